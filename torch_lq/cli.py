@@ -1,0 +1,252 @@
+"""Command line: ``python -m torch_lq solve|evaluate|simulate|train``.
+
+Every command takes SYSTEM, a ``.json``/``.toml`` file with the keys of :meth:`LQSystem.from_dict`
+or the name ``paper``; ``--json`` prints one JSON object instead of text.  Bad files or
+arguments print one line on stderr and exit with status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from torch_lq import exact
+from torch_lq.system import LQSystem
+
+__all__ = ["main", "load_system", "load_policy"]
+
+
+class UsageError(Exception):
+    """A bad argument or input file: reported on one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        raise UsageError(f"{self.prog}: {message}")
+
+
+# ------------------------------------------------------------------------------------------ inputs
+def load_system(spec: str) -> LQSystem:
+    """SYSTEM argument: the name ``paper`` or a system file."""
+    if spec == "paper":
+        return LQSystem.paper()
+    try:
+        return LQSystem.load(spec)
+    except (ValueError, TypeError) as err:
+        raise UsageError(f"system {spec!r}: {err}") from None
+
+
+def load_policy(path: str, system: LQSystem) -> tuple[torch.Tensor, torch.Tensor]:
+    """POLICY argument: a ``.json``/``.toml`` file with ``K`` (n×m) and ``Sigma`` (n×n)."""
+    file = Path(path)
+    try:
+        text = file.read_text()
+        data = tomllib.loads(text) if file.suffix.lower() == ".toml" else json.loads(text)
+    except OSError as err:
+        raise UsageError(f"cannot read policy file {path!r}: {err.strerror}") from None
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as err:
+        raise UsageError(f"policy file {path!r} is not valid {file.suffix[1:].upper() or 'JSON'}: {err}") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"policy file {path!r} must hold an object with keys K and Sigma")
+    unknown = sorted(set(data) - {"K", "Sigma"})
+    if unknown or "K" not in data or "Sigma" not in data:
+        raise UsageError(f"policy file {path!r} must have exactly the keys K and Sigma"
+                         + (f", got unknown key {unknown[0]!r}" if unknown else ""))
+    n, m = system.action_dim, system.state_dim
+    K = _matrix(data["K"], (n, m), "K", path)
+    Sigma = _matrix(data["Sigma"], (n, n), "Sigma", path)
+    if not torch.allclose(Sigma, Sigma.mT, rtol=1e-8, atol=1e-12 * float(Sigma.abs().max())):
+        raise UsageError(f"Sigma in policy file {path!r} must be symmetric")
+    if not bool((torch.linalg.eigvalsh(Sigma) > 0).all()):
+        raise UsageError(f"Sigma in policy file {path!r} must be positive definite")
+    return K, Sigma
+
+
+def _matrix(value: Any, shape: tuple[int, int], name: str, path: str) -> torch.Tensor:
+    try:
+        tensor = torch.as_tensor(value, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise UsageError(f"{name} in policy file {path!r} must be a numeric matrix of shape {shape}") from None
+    if tuple(tensor.shape) != shape:
+        raise UsageError(f"{name} in policy file {path!r} must have shape {shape} (n={shape[0]}), "
+                         f"got {tuple(tensor.shape)}")
+    if not torch.isfinite(tensor).all():
+        raise UsageError(f"{name} in policy file {path!r} must be finite")
+    return tensor
+
+
+# ------------------------------------------------------------------------------------------ output
+def _plain(value: Any) -> Any:
+    """Tensors to nested lists, non-finite floats to None (JSON has no inf)."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().double().tolist()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _emit(result: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps({k: _plain(v) for k, v in result.items()}))
+        return
+    for key, value in result.items():
+        if isinstance(value, torch.Tensor) and value.ndim >= 1:
+            rows = value.detach().cpu().double().reshape(-1, value.shape[-1]).tolist()
+            print(f"{key} =")
+            for row in rows:
+                print("   " + "  ".join(f"{x: .10g}" for x in row))
+        else:
+            print(f"{key} = {_plain(value)}")
+
+
+# ------------------------------------------------------------------------------------------ commands
+def _cmd_solve(args: argparse.Namespace) -> dict:
+    system = load_system(args.system)
+    sol = exact.solve_riccati(system, method=args.method)
+    return dict(P=sol.P, K=sol.K, Sigma=sol.Sigma, cost=sol.cost, residual=sol.residual, iterations=sol.iterations)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> dict:
+    system = load_system(args.system)
+    K, Sigma = load_policy(args.policy, system)
+    rho = float(exact.spectral_radius(system, K))
+    if rho >= 1:
+        return dict(stable=False, spectral_radius=rho, cost=None, P=None, S=None, grad_K=None, grad_Sigma=None)
+    return dict(stable=True, spectral_radius=rho, cost=float(exact.cost(system, K, Sigma)),
+                P=exact.value_matrix(system, K), S=exact.state_covariance(system, K, Sigma),
+                grad_K=exact.gradient_K(system, K, Sigma), grad_Sigma=exact.gradient_Sigma(system, K, Sigma))
+
+
+def _cmd_simulate(args: argparse.Namespace) -> dict:
+    from torch_lq.returns import monte_carlo_cost
+
+    system = load_system(args.system)
+    K, Sigma = load_policy(args.policy, system)
+    mean, stderr = monte_carlo_cost(system, K, Sigma, rollouts=args.rollouts, steps=args.steps, seed=args.seed)
+    return dict(mean_cost=mean, stderr=stderr, rollouts=args.rollouts, steps=args.steps)
+
+
+def _cmd_train(args: argparse.Namespace) -> dict:
+    system = load_system(args.system)
+    K0, Sigma0 = load_policy(args.init, system) if args.init else (None, None)
+    start = time.perf_counter()
+    if args.algo == "rpg":
+        from torch_lq.train_rpg import train_rpg
+
+        result = train_rpg(system, iterations=args.iterations or 250, lr_K=args.lr_K, lr_Sigma=args.lr_Sigma,
+                           K0=K0, Sigma0=Sigma0, line_search=args.line_search, seed=args.seed,
+                           progress=not args.json)
+    elif args.algo == "ipo":
+        from torch_lq.train_rpg import train_ipo
+
+        result = train_ipo(system, iterations=args.iterations or 10, K0=K0, Sigma0=Sigma0, progress=not args.json)
+    else:
+        from torch_lq.train_sbrpg import train_sbrpg
+
+        options = {k: v for k, v in dict(rollouts=args.rollouts, horizon=args.horizon, radius=args.radius,
+                                         lr_K=args.lr_K, lr_Sigma=args.lr_Sigma).items() if v is not None}
+        result = train_sbrpg(system, budget=args.budget, estimator=args.estimator, pullback=args.pullback,
+                             K0=K0, Sigma0=Sigma0, seed=args.seed, progress=not args.json, **options)
+    wall = time.perf_counter() - start
+    if args.out:
+        _write_curve(Path(args.out) / f"{args.algo}_curve.csv", result.history)
+    out = dict(K=result.K, Sigma=result.Sigma, cost=result.cost, optimal_cost=result.optimum.cost,
+               relative_error=result.relative_error, iterations=len(result.history) - 1, wall_s=wall)
+    if args.algo == "sbrpg":
+        out["env_steps"] = result.env_steps
+    return out
+
+
+def _write_curve(path: Path, history: list[dict]) -> None:
+    from torch_lq.training import HISTORY_COLUMNS
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=HISTORY_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(history)
+
+
+# ------------------------------------------------------------------------------------------ parser
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="python -m torch_lq", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def command(name: str, help_text: str, func) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("system", metavar="SYSTEM", help="system file (.json/.toml) or 'paper'")
+        p.add_argument("--json", action="store_true", help="print one JSON object")
+        p.set_defaults(func=func)
+        return p
+
+    p = command("solve", "solve the Riccati equation: P*, K*, Σ*, f*", _cmd_solve)
+    p.add_argument("--method", default="policy_iteration", choices=["policy_iteration", "value_iteration", "doubling"])
+
+    p = command("evaluate", "exact cost, value matrix, state covariance and gradients of a policy", _cmd_evaluate)
+    p.add_argument("--policy", required=True, metavar="POLICY", help="file with K (n×m) and Sigma (n×n)")
+
+    p = command("simulate", "Monte Carlo discounted cost (incl. τ log π) of a policy through LQEnv", _cmd_simulate)
+    p.add_argument("--policy", required=True, metavar="POLICY", help="file with K (n×m) and Sigma (n×n)")
+    p.add_argument("--rollouts", type=_positive_int, default=4096, help="number of trajectories N")
+    p.add_argument("--steps", type=_positive_int, default=50, help="trajectory length L")
+    p.add_argument("--seed", type=int, default=0)
+
+    p = command("train", "train a Gaussian linear policy with RPG, IPO or SB-RPG", _cmd_train)
+    p.add_argument("--algo", required=True, choices=["rpg", "ipo", "sbrpg"])
+    p.add_argument("--iterations", type=_positive_int, help="iterations (rpg: 250, ipo: 10)")
+    p.add_argument("--lr-K", dest="lr_K", type=_positive_float, help="η₁ (rpg default 0.5)")
+    p.add_argument("--lr-Sigma", dest="lr_Sigma", type=_positive_float, help="η₂ (rpg default 0.5)")
+    p.add_argument("--init", metavar="POLICY", help="initial policy file (default K = 0, Σ = 0.5·I)")
+    p.add_argument("--line-search", action="store_true", help="rpg: Armijo backtracking on the exact cost")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", metavar="DIR", help="write the learning curve as DIR/<algo>_curve.csv")
+    p.add_argument("--rollouts", type=_positive_int, help="sbrpg: perturbations M per iteration")
+    p.add_argument("--horizon", type=_positive_int, help="sbrpg: rollout length l")
+    p.add_argument("--radius", type=_positive_float, help="sbrpg: smoothing radius r (r₁ = r₂)")
+    p.add_argument("--estimator", default="two_point", choices=["one_point", "two_point"])
+    p.add_argument("--pullback", default="cholesky", choices=["cholesky", "paper"])
+    p.add_argument("--budget", type=_positive_int, default=1_000_000, help="sbrpg: hard cap on environment steps")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        result = args.func(args)
+    except UsageError as err:
+        print(str(err), file=sys.stderr)
+        return 2
+    except (exact.UnstableGainError, exact.ConvergenceError, ValueError, TypeError) as err:
+        print(f"python -m torch_lq {sys.argv[1] if len(sys.argv) > 1 else ''}: {type(err).__name__}: {err}".strip(),
+              file=sys.stderr)
+        return 2
+    _emit(result, args.json)
+    return 0
