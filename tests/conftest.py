@@ -1,0 +1,27 @@
+"""Shared fixtures: the paper's system, a random vector system, and the ``gpu`` skip."""
+import pytest
+import torch
+
+from torch_lq.system import LQSystem
+
+
+@pytest.fixture
+def paper_system() -> LQSystem:
+    """The scalar-state system of the paper's section 6 (m = 1, n = 3, float64)."""
+    return LQSystem.paper()
+
+
+@pytest.fixture
+def random_system() -> LQSystem:
+    """A seeded 3-state, 2-input system with state- and input-multiplicative and additive noise."""
+    return LQSystem.random(3, 2, generator=torch.Generator().manual_seed(1234))
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skip tests marked ``gpu`` where CUDA is not available."""
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs CUDA (torch.cuda.is_available() is False)")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
