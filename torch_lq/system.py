@@ -13,6 +13,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
 import torch
 
 __all__ = ["LQSystem"]
@@ -28,8 +29,8 @@ def _as_tensor(name: str, value: Any, dtype: torch.dtype) -> torch.Tensor:
     if isinstance(value, torch.Tensor):
         tensor = value
     else:
-        try:
-            tensor = torch.as_tensor(value)
+        try:  # via numpy, so that Python floats stay float64 (torch.as_tensor would make float32)
+            tensor = torch.from_numpy(np.array(value))
         except (TypeError, ValueError, RuntimeError) as err:
             raise TypeError(f"{name} must be a real numeric array, got {type(value).__name__}: {err}") from None
     if tensor.is_complex():
