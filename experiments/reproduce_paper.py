@@ -1,0 +1,238 @@
+"""Reproduce the paper's section 6 experiment (its figures 1 and 2) and show where the library beats it.
+
+On ``LQSystem.paper()``, for several seeds, runs RPG (exact gradients, paper eqs. (4)–(5)), IPO (policy
+iteration), SB-RPG as the paper states it (one-point estimator, ½L⁻¹ĝ pull-back) and SB-RPG with the
+library's defaults (two-point antithetic estimator with common random numbers, Cholesky pull-back),
+against the Riccati optimum f*.  Writes to ``--out`` (default ``results/paper``):
+
+- ``fig1_cost.png``: |f − f*| and |f − f*|/|f*| against iteration and against environment steps;
+- ``fig2_policy.png``: ‖K − K*‖²_F and ‖Σ − Σ*‖²_F, same layout;
+- ``curves.csv`` (method, seed, then one row per iteration), ``summary.json`` and ``summary.md``.
+
+Median and inter-quartile band over seeds.  Same arguments, same ``curves.csv``.
+
+    python experiments/reproduce_paper.py            # the default run (`make demo`)
+    python experiments/reproduce_paper.py --quick    # a seconds-long smoke run
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import platform
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import tqdm
+
+import torch_lq
+from torch_lq import exact
+from torch_lq.system import LQSystem
+from torch_lq.training import HISTORY_COLUMNS, TrainResult
+
+
+@dataclass
+class Args:
+    """Settings of the reproduction (every field is a command-line flag)."""
+
+    out: str = "results/paper"
+    """directory for the figures, curves.csv and the summaries"""
+    seeds: int = 5
+    """number of seeds per stochastic method (seeds 0, 1, …)"""
+    rpg_iterations: int = 250
+    """RPG iterations (η₁ = η₂ = 0.5 from K = 0, Σ = 0.5·I, as the tests use)"""
+    ipo_iterations: int = 10
+    """IPO (policy iteration) iterations"""
+    sbrpg_budget: int = 4_000_000
+    """environment steps per SB-RPG run (a hard cap)"""
+    device: str = "cpu"
+    """torch device for the SB-RPG rollouts"""
+    threads: int = 2
+    """torch.set_num_threads"""
+    quick: bool = False
+    """seconds-long smoke run: 2 seeds, small budgets (used by the tests)"""
+
+    def effective(self) -> "Args":
+        if not self.quick:
+            return self
+        return dataclasses.replace(self, seeds=min(self.seeds, 2), rpg_iterations=60, ipo_iterations=6,
+                                   sbrpg_budget=200_000)
+
+
+def parse_args(argv=None) -> Args:
+    """CleanRL-style: one flag per dataclass field, its docstring as the help."""
+    import ast
+    import inspect
+
+    doc = {}
+    tree = ast.parse(inspect.getsource(Args))
+    body = tree.body[0].body
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            doc[node.target.id] = nxt.value.value
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            parser.add_argument(flag, action="store_true", help=doc.get(f.name))
+        else:
+            parser.add_argument(flag, type=type(f.default), default=f.default,
+                                help=f"{doc.get(f.name)} (default: {f.default})")
+    return Args(**vars(parser.parse_args(argv)))
+
+
+# ------------------------------------------------------------------------------------------ the methods
+def _methods(args: Args) -> dict[str, tuple[bool, Callable[[LQSystem, int], TrainResult]]]:
+    """name -> (stochastic?, run(system, seed))."""
+    from torch_lq.train_rpg import train_ipo, train_rpg
+    from torch_lq.train_sbrpg import paper_settings, train_sbrpg
+
+    return {
+        "RPG (exact gradient)": (False, lambda s, seed: train_rpg(s, iterations=args.rpg_iterations)),
+        "IPO (policy iteration)": (False, lambda s, seed: train_ipo(s, iterations=args.ipo_iterations)),
+        "SB-RPG, paper (one-point, ½L⁻¹ĝ)": (True, lambda s, seed: train_sbrpg(
+            s, budget=args.sbrpg_budget, seed=seed, device=args.device, **paper_settings())),
+        "SB-RPG, torch_lq default (two-point CRN, Cholesky)": (True, lambda s, seed: train_sbrpg(
+            s, budget=args.sbrpg_budget, seed=seed, device=args.device)),
+    }
+
+
+def run_all(args: Args) -> tuple[dict[str, list[TrainResult]], exact.RiccatiSolution]:
+    system = LQSystem.paper()
+    optimum = exact.solve_riccati(system)
+    methods = _methods(args)
+    jobs = [(name, seed) for name, (stochastic, _) in methods.items()
+            for seed in (range(args.seeds) if stochastic else [0])]
+    results: dict[str, list[TrainResult]] = {name: [] for name in methods}
+    for name, seed in tqdm.tqdm(jobs, desc="runs", unit="run"):
+        results[name].append(methods[name][1](system, seed))
+    return results, optimum
+
+
+# ------------------------------------------------------------------------------------------ outputs
+def write_curves(path: Path, results: dict[str, list[TrainResult]]) -> None:
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["method", "seed", *HISTORY_COLUMNS])
+        for name, runs in results.items():
+            for seed, run in enumerate(runs):
+                for row in run.history:
+                    writer.writerow([name, seed, *(repr(row[c]) if isinstance(row[c], float) else row[c]
+                                                   for c in HISTORY_COLUMNS)])
+
+
+def summarise(args: Args, results: dict[str, list[TrainResult]], optimum: exact.RiccatiSolution,
+              wall: dict[str, float]) -> dict:
+    methods = {}
+    for name, runs in results.items():
+        finals = [run.history[-1] for run in runs]
+        methods[name] = dict(
+            seeds=len(runs),
+            final_rel_error_median=statistics.median(r["rel_error"] for r in finals),
+            final_abs_error_median=statistics.median(r["abs_error"] for r in finals),
+            final_K_error_median=statistics.median(r["K_error"] for r in finals),
+            final_Sigma_error_median=statistics.median(r["Sigma_error"] for r in finals),
+            final_rel_error_per_seed=[r["rel_error"] for r in finals],
+            iterations=finals[0]["iteration"],
+            env_steps=max(r["env_steps"] for r in finals),
+            wall_s=wall[name],
+        )
+    return dict(system="LQSystem.paper()", optimal_cost=optimum.cost, settings=dataclasses.asdict(args),
+                methods=methods, versions=dict(torch_lq=torch_lq.__version__, torch=torch.__version__,
+                                               python=platform.python_version()))
+
+
+def summary_markdown(summary: dict) -> str:
+    lines = [f"f* = {summary['optimal_cost']:.12g} (Riccati, policy iteration)", "",
+             "| method | seeds | final rel. error (median) | final abs. error | ‖K−K*‖²_F | ‖Σ−Σ*‖²_F "
+             "| iterations | env steps | wall s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, m in summary["methods"].items():
+        lines.append(f"| {name} | {m['seeds']} | {m['final_rel_error_median']:.3e} | "
+                     f"{m['final_abs_error_median']:.3e} | {m['final_K_error_median']:.3e} | "
+                     f"{m['final_Sigma_error_median']:.3e} | {m['iterations']} | {m['env_steps']:,} | "
+                     f"{m['wall_s']:.1f} |")
+    lines += ["", "The paper reports about 5 % relative error for SB-RPG (its figure 1)."]
+    return "\n".join(lines) + "\n"
+
+
+def _band(runs: list[TrainResult], key: str, x_key: str):
+    """x grid and the 25/50/75 % quantiles over seeds of ``key`` (the last value at or before x)."""
+    if x_key == "iteration":
+        length = min(len(r.history) for r in runs)
+        x = np.arange(length)
+        ys = np.array([[row[key] for row in r.history[:length]] for r in runs])
+    else:
+        x = np.unique(np.concatenate([[row[x_key] for row in r.history] for r in runs]))
+        ys = []
+        for r in runs:
+            xs = np.array([row[x_key] for row in r.history])
+            vals = np.array([row[key] for row in r.history])
+            ys.append(vals[np.clip(np.searchsorted(xs, x, side="right") - 1, 0, len(xs) - 1)])
+        ys = np.array(ys)
+    ys = np.maximum(ys, 1e-300)  # log axes
+    return x, np.quantile(ys, 0.25, axis=0), np.median(ys, axis=0), np.quantile(ys, 0.75, axis=0)
+
+
+def plot(path: Path, results: dict[str, list[TrainResult]], panels: list[tuple[str, str]], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(panels), figsize=(5.2 * len(panels), 8), squeeze=False)
+    for col, (key, label) in enumerate(panels):
+        for row, x_key in enumerate(("iteration", "env_steps")):
+            ax = axes[row][col]
+            for name, runs in results.items():
+                if x_key == "env_steps" and runs[0].env_steps == 0:
+                    continue  # model-based: no environment steps
+                x, lo, mid, hi = _band(runs, key, x_key)
+                (line,) = ax.plot(x, mid, label=name)
+                if len(runs) > 1:
+                    ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.25, linewidth=0)
+            ax.set_yscale("log")
+            if x_key == "env_steps":
+                ax.set_xscale("log")
+            ax.set_xlabel("iteration" if x_key == "iteration" else "environment steps")
+            ax.set_ylabel(label)
+            ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(title + " — median and inter-quartile band over seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv).effective()
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    results, optimum = run_all(args)
+    wall = {name: sum(r.wall_s for r in runs) for name, runs in results.items()}
+    write_curves(out / "curves.csv", results)
+    summary = summarise(args, results, optimum, wall)
+    summary["total_wall_s"] = time.perf_counter() - start
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    text = summary_markdown(summary)
+    (out / "summary.md").write_text(text)
+    plot(out / "fig1_cost.png", results, [("abs_error", "|f − f*|"), ("rel_error", "|f − f*| / |f*|")],
+         "Figure 1: cost error on the paper's system")
+    plot(out / "fig2_policy.png", results, [("K_error", "‖K − K*‖²_F"), ("Sigma_error", "‖Σ − Σ*‖²_F")],
+         "Figure 2: policy error on the paper's system")
+    print(text)
+    print(f"figures: {out / 'fig1_cost.png'}, {out / 'fig2_policy.png'}; curves: {out / 'curves.csv'}; "
+          f"total {summary['total_wall_s']:.0f} s")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""Subprocess tests of `python -m torch_lq` (each command with --json, and one bad input each)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from torch_lq import exact
+from torch_lq.system import LQSystem
+
+REFERENCE_COST = 1.0082251175556403  # DESIGN.md §5
+
+
+def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "torch_lq", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def run_json(*args: str) -> dict:
+    proc = run_cli(*args, "--json")
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+def assert_usage_error(proc: subprocess.CompletedProcess, match: str) -> None:
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert match in lines[0]
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.fixture
+def policy_file(tmp_path):
+    def write(K, Sigma, name="policy.json"):
+        path = tmp_path / name
+        path.write_text(json.dumps({"K": K, "Sigma": Sigma}))
+        return str(path)
+    return write
+
+
+class TestSolve:
+    def test_paper_json(self):
+        out = run_json("solve", "paper")
+        assert set(out) == {"P", "K", "Sigma", "cost", "residual", "iterations"}
+        assert out["cost"] == pytest.approx(REFERENCE_COST, rel=1e-10)
+        assert out["P"] == [[pytest.approx(0.6535535113050935, rel=1e-10)]]
+        assert len(out["K"]) == 3 and len(out["K"][0]) == 1  # K is n×m
+        assert out["residual"] < 1e-12
+
+    def test_system_file_matches_library(self, tmp_path):
+        system = LQSystem.random(3, 2, generator=torch.Generator().manual_seed(3))
+        path = tmp_path / "sys.toml"
+        system.save(path)
+        out = run_json("solve", str(path), "--method", "doubling")
+        assert out["cost"] == pytest.approx(exact.solve_riccati(system).cost, rel=1e-10)
+
+    def test_unknown_key_is_one_line(self, tmp_path):
+        path = tmp_path / "bad.json"
+        path.write_text(json.dumps({**LQSystem.paper().to_dict(), "gama": 0.5}))
+        assert_usage_error(run_cli("solve", str(path), "--json"), "gama")
+
+    def test_missing_file(self):
+        assert_usage_error(run_cli("solve", "does_not_exist.json"), "does_not_exist.json")
+
+
+class TestEvaluate:
+    def test_stable_policy(self, policy_file):
+        K, Sigma = [[0.1], [0.2], [0.3]], (0.5 * torch.eye(3)).tolist()
+        out = run_json("evaluate", "paper", "--policy", policy_file(K, Sigma))
+        assert set(out) == {"stable", "spectral_radius", "cost", "P", "S", "grad_K", "grad_Sigma"}
+        system = LQSystem.paper()
+        Kt, St = torch.tensor(K, dtype=torch.float64), torch.tensor(Sigma, dtype=torch.float64)
+        assert out["stable"] is True
+        assert out["cost"] == pytest.approx(float(exact.cost(system, Kt, St)), rel=1e-12)
+        torch.testing.assert_close(torch.tensor(out["grad_K"], dtype=torch.float64),
+                                   exact.gradient_K(system, Kt, St), rtol=1e-12, atol=0)
+
+    def test_unstable_policy_reports_null_cost(self, policy_file):
+        out = run_json("evaluate", "paper", "--policy", policy_file([[10.0], [20.0], [30.0]], torch.eye(3).tolist()))
+        assert out["stable"] is False and out["cost"] is None and out["spectral_radius"] >= 1
+
+    def test_wrong_shape(self, policy_file):
+        proc = run_cli("evaluate", "paper", "--policy", policy_file([[0.1, 0.2, 0.3]], torch.eye(3).tolist()))
+        assert_usage_error(proc, "K")
