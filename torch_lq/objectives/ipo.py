@@ -1,0 +1,92 @@
+"""Iterative policy optimisation (IPO: policy iteration of Guo, Li & Xu) as a TorchRL ``LossModule``."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torch_lq import exact
+from torch_lq.objectives.rpg import ModelBasedLoss
+from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.system import LQSystem
+
+__all__ = ["IPOLoss"]
+
+
+class IPOLoss(ModelBasedLoss):
+    """Policy iteration (DESIGN.md §2; the IPO method of Guo, Li & Xu) as a regression loss.
+
+    At the policy's current K (admissible), with P_K the value matrix and M_K the control
+    curvature, policy iteration moves to the greedy policy
+
+        K⁺ = γ M_K⁻¹ Bᵀ P_K A,      Σ⁺ = (τ/2) M_K⁻¹
+
+    (``exact.optimal_gain``, ``exact.control_curvature``, ``exact.value_matrix``).  The loss
+
+        loss_objective = ½ ‖K − K⁺‖²_F + ½ ‖L_raw − L_raw⁺‖²_F,   L_raw⁺ = raw(chol Σ⁺),
+
+    has gradient (K − K⁺, L_raw − L_raw⁺), so one ``torch.optim.SGD(policy.parameters(), lr=1)``
+    step *is* the policy-iteration update (lr ∈ (0, 1): a damped update in the raw
+    parameters).  It converges quadratically to the Riccati optimum from any admissible K.
+
+    With population dims, the loss sums over the population.  Output keys (detached but
+    ``loss_objective``): ``cost`` f(K, Σ) at the current policy, ``spectral_radius`` ρ(γ𝓛_K),
+    ``step_norm_K`` ‖K⁺ − K‖_F, ``step_norm_Sigma`` ‖Σ⁺ − Σ‖_F, ``K_target``, ``Sigma_target``,
+    and ``optimality_gap`` f − f* when ``optimum`` was given.
+
+    Args:
+        policy: the policy (Parameters shared, not copied).
+        system: the LQ system; needs τ > 0 (Σ⁺ = (τ/2)M⁻¹ must be positive definite).
+        optimum: f* as a float or :class:`~torch_lq.exact.RiccatiSolution` (optional).
+
+    Raises:
+        ValueError: τ = 0.
+        torch_lq.exact.UnstableGainError (from forward): K is not admissible.
+
+    Examples:
+        >>> import torch
+        >>> from torch_lq import LQSystem
+        >>> from torch_lq.policy import GaussianLinearPolicy
+        >>> system = LQSystem.paper()
+        >>> policy = GaussianLinearPolicy(K=torch.zeros(3, 1), Sigma=0.5 * torch.eye(3))
+        >>> loss, optim = IPOLoss(policy, system), torch.optim.SGD(policy.parameters(), lr=1.0)
+        >>> for _ in range(6):
+        ...     optim.zero_grad(); loss()["loss_objective"].backward(); optim.step()
+        >>> round(float(loss()["cost"]), 10)
+        1.0082251176
+    """
+
+    out_keys = ["loss_objective", "cost", "spectral_radius", "step_norm_K", "step_norm_Sigma", "K_target",
+                "Sigma_target", "optimality_gap"]
+
+    def __init__(self, policy: GaussianLinearPolicy, system: LQSystem, *,
+                 optimum: float | exact.RiccatiSolution | None = None) -> None:
+        super().__init__(policy, system, optimum=optimum)
+        if not system.tau > 0:
+            raise ValueError(f"IPO needs tau > 0 (its covariance update Σ = (τ/2)M⁻¹), got tau={system.tau}")
+
+    def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
+        """The policy-iteration targets and the regression loss towards them (tensordict ignored)."""
+        K, L_raw = self._policy_parameters()
+        system = self.system
+        with torch.no_grad():
+            L = GaussianLinearPolicy.raw_to_cholesky(L_raw)
+            Sigma = L @ L.mT
+            rho = exact.spectral_radius(system, K)
+            P = exact.value_matrix(system, K)                    # raises UnstableGainError
+            f = (P @ system.X0).diagonal(dim1=-2, dim2=-1).sum(-1) + exact.q_value(system, K, Sigma, P)
+            K_target = exact.optimal_gain(system, P)
+            Sigma_target = 0.5 * system.tau * torch.linalg.inv(exact.control_curvature(system, P))
+            Sigma_target = (Sigma_target + Sigma_target.mT) / 2
+            L_raw_target = GaussianLinearPolicy.cholesky_to_raw(torch.linalg.cholesky(Sigma_target))
+        loss = 0.5 * ((K - K_target) ** 2).sum() + 0.5 * ((L_raw - L_raw_target) ** 2).sum()
+        out = TensorDict(
+            loss_objective=loss,
+            cost=f,
+            spectral_radius=rho,
+            step_norm_K=torch.linalg.matrix_norm(K_target - K.detach()),
+            step_norm_Sigma=torch.linalg.matrix_norm(Sigma_target - Sigma),
+            K_target=K_target,
+            Sigma_target=Sigma_target,
+            batch_size=[],
+        )
+        return self._add_gap(out, f)

@@ -1,0 +1,165 @@
+"""Regularised policy gradient (RPG, paper §3, eqs. (4)–(5)) as a TorchRL ``LossModule``."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from torchrl.objectives import LossModule
+
+from torch_lq import exact
+from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.system import LQSystem
+
+__all__ = ["ModelBasedLoss", "RPGLoss"]
+
+
+class ModelBasedLoss(LossModule):
+    """Base of the exact (model-based) losses: a policy, the system, and optionally f*.
+
+    The policy's Parameters are registered with ``convert_to_functional`` under
+    ``actor_network_params`` (the same Parameter objects, so optimisers built on
+    ``policy.parameters()`` or ``loss.parameters()`` act on the policy itself).
+    """
+
+    actor_network: GaussianLinearPolicy
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+
+    @dataclass
+    class _AcceptedKeys:
+        """The model-based losses read no tensordict entries; nothing to configure."""
+
+    default_value_estimator = None
+    in_keys: list = []
+
+    def __init__(self, policy: GaussianLinearPolicy, system: LQSystem, *,
+                 optimum: float | exact.RiccatiSolution | None = None) -> None:
+        if not isinstance(policy, GaussianLinearPolicy):
+            raise TypeError(f"policy must be a GaussianLinearPolicy, got {type(policy).__name__}")
+        if not isinstance(system, LQSystem):
+            raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
+        if (policy.action_dim, policy.state_dim) != (system.action_dim, system.state_dim):
+            raise ValueError(f"policy has K of shape [*pop, {policy.action_dim}, {policy.state_dim}], but the system "
+                             f"needs [*pop, n, m] = [*pop, {system.action_dim}, {system.state_dim}]")
+        if policy.K.dtype != system.dtype:
+            raise TypeError(f"policy dtype {policy.K.dtype} differs from the system's {system.dtype}")
+        super().__init__()
+        self.convert_to_functional(policy, "actor_network")
+        self.system = system
+        if isinstance(optimum, exact.RiccatiSolution):
+            optimum = optimum.cost
+        if optimum is not None and not isinstance(optimum, (int, float)):
+            raise TypeError(f"optimum must be a float, a RiccatiSolution or None, got {type(optimum).__name__}")
+        self.optimal_cost = None if optimum is None else float(optimum)
+
+    def _policy_parameters(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The policy's (K, L_raw) Parameters."""
+        return self.actor_network_params["K"], self.actor_network_params["L_raw"]
+
+    def _add_gap(self, out: TensorDict, f: torch.Tensor) -> TensorDict:
+        """Add ``optimality_gap`` = f − f* when f* is known."""
+        if self.optimal_cost is not None:
+            out.set("optimality_gap", f - self.optimal_cost)
+        return out
+
+
+class RPGLoss(ModelBasedLoss):
+    """The exact RPG objective of Diaz, Li & Zhang (paper §3), over a :class:`GaussianLinearPolicy`.
+
+    Model-based: the loss reads nothing from the tensordict (any, or none, may be passed) and
+    evaluates the closed forms of DESIGN.md §2 at the policy's current (K, Σ = L Lᵀ).
+
+    ``loss_objective`` has the value f(K, Σ) and a surrogate gradient:
+
+    - with respect to ``K``: the **preconditioned** gradient ∇_K f · S_{K,Σ}⁻¹ = 2 E_K
+      (E_K = M_K K − γ Bᵀ P_K A), so ``torch.optim.SGD(lr=η₁)`` on K is eq. (4),
+      K ← K − η₁ ∇_K f S⁻¹, exactly (``preconditioned=False``: the plain ∇_K f = 2 E_K S);
+    - with respect to ``L_raw``: the true gradient of f(K, L Lᵀ) through the policy's
+      parameterisation, from ∇_Σ f = (M_K − (τ/2) Σ⁻¹)/(1 − γ).
+
+    Eq. (5), Σ ← Σ − η₂ Σ ∇_Σ f Σ, is not an SGD step on any parameter of the policy: use
+    :class:`torch_lq.optim.PolicyOptimizer`, which recovers ∇_Σ f from ``L_raw.grad`` and applies
+    it exactly (SGD on the policy's own parameters also works, as plain gradient descent on L_raw).
+
+    With population dims [*pop] on the policy, ``loss_objective`` is Σ_pop f, so each member
+    receives its own gradient; the diagnostics then have shape [*pop].
+
+    Output keys (all but ``loss_objective`` detached):
+
+    - ``loss_objective``: f (value) with the surrogate gradient above.
+    - ``cost``: f(K, Σ).
+    - ``grad_norm_K``, ``grad_norm_Sigma``: ‖∇_K f‖_F and ‖∇_Σ f‖_F (true gradients).
+    - ``decrease_rate_K`` = ⟨∇_K f, K.grad⟩ and ``decrease_rate_Sigma`` = ⟨∇_Σ f, Σ ∇_Σ f Σ⟩:
+      one PolicyOptimizer step decreases f by η₁·rate_K + η₂·rate_Σ to first order (the Armijo
+      slope).
+    - ``spectral_radius``: ρ(γ 𝓛_K) (< 1: admissible).
+    - ``optimality_gap``: f − f*, only when ``optimum`` was given.
+
+    Args:
+        policy: the policy; its ``K`` and ``L_raw`` Parameters are shared, not copied.
+        system: the LQ system.
+        optimum: f* as a float or an :class:`~torch_lq.exact.RiccatiSolution` (optional).
+        preconditioned: put ∇_K f S⁻¹ (default, eq. (4)) or ∇_K f in ``K.grad``.
+
+    Raises (from forward):
+        torch_lq.exact.UnstableGainError: the policy's K is not admissible (f = +inf).
+
+    Examples:
+        >>> import torch
+        >>> from torch_lq import LQSystem
+        >>> from torch_lq.policy import GaussianLinearPolicy
+        >>> system = LQSystem.paper()
+        >>> policy = GaussianLinearPolicy(K=torch.zeros(3, 1), Sigma=0.5 * torch.eye(3))
+        >>> loss = RPGLoss(policy, system)
+        >>> optim = torch.optim.SGD([policy.K], lr=0.5)          # eq. (4) on K
+        >>> out = loss(); out["loss_objective"].backward(); optim.step()
+        >>> bool(loss()["cost"] < out["cost"])
+        True
+    """
+
+    out_keys = ["loss_objective", "cost", "grad_norm_K", "grad_norm_Sigma", "decrease_rate_K",
+                "decrease_rate_Sigma", "spectral_radius", "optimality_gap"]
+
+    def __init__(self, policy: GaussianLinearPolicy, system: LQSystem, *,
+                 optimum: float | exact.RiccatiSolution | None = None, preconditioned: bool = True) -> None:
+        super().__init__(policy, system, optimum=optimum)
+        if not isinstance(preconditioned, bool):
+            raise TypeError(f"preconditioned must be a bool, got {type(preconditioned).__name__}")
+        self.preconditioned = preconditioned
+
+    def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
+        """f and its RPG surrogate at the policy's current parameters (the tensordict is ignored)."""
+        K_param, L_raw = self._policy_parameters()
+        system = self.system
+        with torch.no_grad():
+            K = K_param.detach()
+            L = GaussianLinearPolicy.raw_to_cholesky(L_raw.detach())
+            Sigma = L @ L.mT
+            rho = exact.spectral_radius(system, K)
+            P = exact.value_matrix(system, K)                     # raises UnstableGainError
+            M = exact.control_curvature(system, P)
+            S = exact.state_covariance(system, K, Sigma)
+            f = _trace(P @ system.X0) + exact.q_value(system, K, Sigma, P)
+            E = M @ K - system.gamma * system.B.mT @ P @ system.A
+            grad_K = 2 * E @ S                                    # ∇_K f
+            direction_K = 2 * E if self.preconditioned else grad_K  # what K.grad receives
+            G = exact.gradient_Sigma(system, K, Sigma)            # ∇_Σ f (symmetric)
+        Sigma_theta = self.actor_network.raw_to_cholesky(L_raw)
+        Sigma_theta = Sigma_theta @ Sigma_theta.mT
+        surrogate = (direction_K * K_param).sum() + (G * Sigma_theta).sum()
+        out = TensorDict(
+            loss_objective=f.sum() + (surrogate - surrogate.detach()),
+            cost=f,
+            grad_norm_K=torch.linalg.matrix_norm(grad_K),
+            grad_norm_Sigma=torch.linalg.matrix_norm(G),
+            decrease_rate_K=(grad_K * direction_K).sum((-2, -1)),
+            decrease_rate_Sigma=(G * (Sigma @ G @ Sigma)).sum((-2, -1)),
+            spectral_radius=rho,
+            batch_size=[],
+        )
+        return self._add_gap(out, f)
+
+
+def _trace(X: torch.Tensor) -> torch.Tensor:
+    return X.diagonal(dim1=-2, dim2=-1).sum(-1)

@@ -1,0 +1,195 @@
+"""Training loops for the model-based methods: RPG (paper §3) and IPO (policy iteration).
+
+Both run TorchRL's usual loop on a :class:`~torch_lq.policy.GaussianLinearPolicy`,
+
+    loss_td = loss(td); loss_td["loss_objective"].backward(); optimizer.step()
+
+with :class:`~torch_lq.objectives.RPGLoss` + :class:`~torch_lq.optim.PolicyOptimizer` (RPG) or
+:class:`~torch_lq.objectives.IPOLoss` + ``torch.optim.SGD(lr=1)`` (IPO), and return a
+:class:`~torch_lq.training.TrainResult` with one :func:`~torch_lq.training.progress_row` per
+iteration (row 0: the initial policy).  Optional: a tqdm bar and any ``torchrl.record.loggers``
+logger (e.g. ``CSVLogger``), which receives every row and the loss diagnostics per iteration.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import torch
+import tqdm
+from tensordict import TensorDict
+
+from torch_lq import exact
+from torch_lq.objectives import IPOLoss, RPGLoss
+from torch_lq.optim import NonPositiveDefiniteError, PolicyOptimizer
+from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.system import LQSystem
+from torch_lq.training import TrainResult, progress_row
+
+__all__ = ["train_rpg", "train_ipo", "initial_policy"]
+
+#: Default step sizes η₁ = η₂ = 0.5 (the paper's system reaches 1e-9 relative error in about 190 iterations).
+DEFAULT_LR = 0.5
+
+
+def initial_policy(system: LQSystem, K0=None, Sigma0=None) -> GaussianLinearPolicy:
+    """The starting policy: K0 (default 0) and Σ0 (default 0.5·I), checked admissible.
+
+    Raises:
+        torch_lq.exact.UnstableGainError: K0 (or K = 0 when K0 is None) is not admissible.
+    """
+    n, m, dtype = system.action_dim, system.state_dim, system.dtype
+    K = torch.zeros(n, m, dtype=dtype, device=system.device) if K0 is None else K0
+    Sigma = 0.5 * torch.eye(n, dtype=dtype, device=system.device) if Sigma0 is None else Sigma0
+    policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype, device=system.device)
+    if (policy.action_dim, policy.state_dim) != (n, m):
+        raise ValueError(f"K0 must have shape [n, m] = [{n}, {m}], got {tuple(policy.K.shape)}")
+    rho = float(exact.spectral_radius(system, policy.K.detach()))
+    if not rho < 1:
+        which = "K = 0 (the default initial gain)" if K0 is None else "the initial gain K0"
+        raise exact.UnstableGainError(
+            f"{which} is not admissible for this system: ρ(γ𝓛_K) = {rho:.6g} ≥ 1. Give an admissible initial "
+            f"policy (K0=..., or --init POLICY on the command line), e.g. a stabilising gain such as "
+            f"exact.solve_riccati(system).K")
+    return policy
+
+
+def train_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = DEFAULT_LR,
+              lr_Sigma: float | None = DEFAULT_LR, K0=None, Sigma0=None, line_search: bool = False,
+              optimum: exact.RiccatiSolution | None = None, logger=None, progress: bool = False,
+              seed: int = 0) -> TrainResult:
+    """Regularised policy gradient, paper eqs. (4)–(5): K ← K − η₁∇_K f S⁻¹, Σ ← Σ − η₂Σ∇_Σ fΣ.
+
+    Args:
+        system: the LQ system.
+        iterations: number of updates.
+        lr_K, lr_Sigma: η₁, η₂ (None: the default 0.5).  With ``line_search`` they are the first
+            trial of each iteration's backtracking.
+        K0, Sigma0: initial policy (default K = 0, Σ = 0.5·I); K0 must be admissible.
+        line_search: Armijo backtracking on the exact cost (:meth:`PolicyOptimizer.line_search_step`):
+            each iteration tries (η₁, η₂)·s for s = 1, ½, ¼, … and takes the first step that keeps
+            Σ positive definite, K admissible and decreases f sufficiently.  The rows record the
+            accepted η₁s, η₂s; the logger also gets ``rejected_steps``.
+        optimum: the Riccati optimum (default: ``exact.solve_riccati(system)``).
+        logger: a ``torchrl.record.loggers`` Logger (anything with ``log_scalar(name, value, step)``).
+        progress: show a tqdm bar.
+        seed: unused: RPG is deterministic (accepted so every trainer takes the same arguments).
+
+    Raises:
+        torch_lq.exact.UnstableGainError: K0 is not admissible, or (fixed rule) a step left the
+            admissible set.
+        NonPositiveDefiniteError: (fixed rule) a step made Σ non positive definite.
+        torch_lq.optim.LineSearchError: (line search) no acceptable step was found.
+
+    Examples:
+        >>> from torch_lq import LQSystem
+        >>> result = train_rpg(LQSystem.paper(), iterations=250)
+        >>> result.relative_error < 1e-9
+        True
+    """
+    del seed
+    lr_K = DEFAULT_LR if lr_K is None else lr_K
+    lr_Sigma = DEFAULT_LR if lr_Sigma is None else lr_Sigma
+    policy = initial_policy(system, K0, Sigma0)
+    optimum = exact.solve_riccati(system) if optimum is None else optimum
+    loss = RPGLoss(policy, system, optimum=optimum)
+    optimizer = PolicyOptimizer(policy, lr_K=lr_K, lr_Sigma=lr_Sigma)
+
+    def cost(K: torch.Tensor, Sigma: torch.Tensor) -> float:
+        return float(exact.cost(system, K, Sigma))
+
+    def update(iteration: int) -> tuple[dict, float, float]:
+        optimizer.zero_grad()
+        out = loss(TensorDict())
+        out["loss_objective"].backward()
+        if line_search:
+            slope = float(lr_K * out["decrease_rate_K"] + lr_Sigma * out["decrease_rate_Sigma"])
+            result = optimizer.line_search_step(cost, cost0=float(out["cost"]), slope=slope)
+            scale, rejected = result.scale, result.rejected
+        else:
+            try:
+                optimizer.step()
+            except NonPositiveDefiniteError as err:
+                raise NonPositiveDefiniteError(f"iteration {iteration}: {err}. The fixed step sizes (lr_K={lr_K:g}, "
+                                               f"lr_Sigma={lr_Sigma:g}) are too large: use smaller ones or "
+                                               f"line_search=True (--line-search)") from None
+            scale, rejected = 1.0, 0
+        metrics = {key: float(value) for key, value in out.items() if key != "loss_objective"}
+        metrics["rejected_steps"] = float(rejected)
+        return metrics, scale * lr_K, scale * lr_Sigma
+
+    return _train(system, policy, optimum, iterations, update, logger, progress, "rpg",
+                  diverged="the step left the admissible set (f = +inf); use smaller step sizes or line_search=True")
+
+
+def train_ipo(system: LQSystem, *, iterations: int = 10, K0=None, Sigma0=None,
+              optimum: exact.RiccatiSolution | None = None, logger=None, progress: bool = False) -> TrainResult:
+    """Policy iteration (IPO): K ← γM_K⁻¹BᵀP_K A, Σ ← (τ/2)M_K⁻¹, as :class:`IPOLoss` + SGD(lr=1).
+
+    Converges quadratically from any admissible K0 (default K = 0; Σ0, default 0.5·I, only
+    enters row 0).  The rows record lr_K = lr_Sigma = 1 (the SGD step size that makes the
+    regression step the full policy-iteration update).  Arguments as in :func:`train_rpg`.
+
+    Raises:
+        torch_lq.exact.UnstableGainError: K0 is not admissible.
+        ValueError: the system has τ = 0.
+
+    Examples:
+        >>> from torch_lq import LQSystem
+        >>> train_ipo(LQSystem.paper()).relative_error < 1e-12
+        True
+    """
+    policy = initial_policy(system, K0, Sigma0)
+    optimum = exact.solve_riccati(system) if optimum is None else optimum
+    loss = IPOLoss(policy, system, optimum=optimum)
+    optimizer = torch.optim.SGD(policy.parameters(), lr=1.0)
+
+    def update(iteration: int) -> tuple[dict, float, float]:
+        optimizer.zero_grad()
+        out = loss(TensorDict())
+        out["loss_objective"].backward()
+        optimizer.step()
+        metrics = {key: float(out[key]) for key in ("cost", "spectral_radius", "step_norm_K", "step_norm_Sigma",
+                                                    "optimality_gap")}
+        return metrics, 1.0, 1.0
+
+    return _train(system, policy, optimum, iterations, update, logger, progress, "ipo",
+                  diverged="policy iteration produced an inadmissible gain")
+
+
+def _train(system: LQSystem, policy: GaussianLinearPolicy, optimum: exact.RiccatiSolution, iterations: int,
+           update: Callable[[int], tuple[dict, float, float]], logger, progress: bool, name: str,
+           diverged: str) -> TrainResult:
+    """The shared loop: row 0, then ``iterations`` calls of ``update`` with a row (and log entry) each."""
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"iterations must be a non-negative integer, got {iterations!r}")
+    start = time.perf_counter()
+    history = [_row(system, optimum, policy, 0)]
+    _log(logger, history[0], 0)
+    with tqdm.tqdm(total=iterations, desc=name, disable=not progress) as bar:
+        for iteration in range(1, iterations + 1):
+            metrics, lr_K, lr_Sigma = update(iteration)
+            row = _row(system, optimum, policy, iteration, lr_K=lr_K, lr_Sigma=lr_Sigma)
+            if not math.isfinite(row["cost"]):
+                raise exact.UnstableGainError(f"iteration {iteration}: {diverged}")
+            history.append(row)
+            _log(logger, {**row, **{f"loss/{key}": value for key, value in metrics.items()}}, iteration)
+            bar.update(1)
+            bar.set_postfix(rel_error=f"{row['rel_error']:.3e}")
+    return TrainResult(K=policy.K.detach().clone(), Sigma=policy.Sigma.detach().clone(), history=history,
+                       env_steps=0, wall_s=time.perf_counter() - start, optimum=optimum)
+
+
+def _row(system: LQSystem, optimum: exact.RiccatiSolution, policy: GaussianLinearPolicy, iteration: int,
+         **lrs: float) -> dict:
+    with torch.no_grad():
+        return progress_row(system, optimum, policy.K, policy.Sigma, iteration=iteration, **lrs)
+
+
+def _log(logger, metrics: dict, step: int) -> None:
+    if logger is None:
+        return
+    for key, value in metrics.items():
+        if key != "iteration":
+            logger.log_scalar(key, float(value), step=step)
