@@ -1,6 +1,8 @@
 """torch_lq: entropy-regularised LQ control with multiplicative noise, as TorchRL objects."""
 from torch_lq.system import LQSystem
 from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.env import LQEnv
+from torch_lq.returns import discounted_cost, monte_carlo_cost
 
 __version__ = "0.1.0"
-__all__ = ["LQSystem", "GaussianLinearPolicy", "__version__"]
+__all__ = ["LQSystem", "GaussianLinearPolicy", "LQEnv", "discounted_cost", "monte_carlo_cost", "__version__"]

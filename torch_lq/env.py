@@ -1,0 +1,298 @@
+"""The LQ system with multiplicative noise as a batched TorchRL environment (DESIGN.md §1, §6).
+
+One environment holds a whole population of trajectories in its batch: one
+``env.rollout(l, policy, break_when_any_done=False)`` steps all of them at once as tensors.
+The dynamics and stage reward are
+
+    x_{t+1} = A x_t + B u_t + Σ_i w^x_{t,i} C_i x_t + Σ_j w^u_{t,j} D_j u_t + W^{1/2} e_t
+    r_t     = −(x_tᵀ Q x_t + u_tᵀ R u_t)
+
+(the entropy term τ log π belongs to the learner; the environment never sees τ).
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from torch_lq.system import LQSystem
+
+__all__ = ["LQEnv", "NOISE_LAWS"]
+
+#: Laws of the dynamics noise w^x, w^u, e and of x0's driving noise (zero mean, unit variance).
+NOISE_LAWS = ("gaussian", "rademacher")
+
+
+def _psd_factor(M: torch.Tensor) -> torch.Tensor:
+    """F with F Fᵀ = M for a symmetric M ⪰ 0: the Cholesky factor, or V diag(√λ₊) if M is singular."""
+    F, info = torch.linalg.cholesky_ex(M)
+    if int(info) == 0:
+        return F
+    eigvals, eigvecs = torch.linalg.eigh(M)
+    return eigvecs * eigvals.clamp_min(0).sqrt()
+
+
+class LQEnv(EnvBase):
+    """A batch of trajectories of an :class:`~torch_lq.system.LQSystem` as a TorchRL ``EnvBase``.
+
+    Args:
+        system: the LQ system (its ``gamma`` and ``tau`` are not used by the environment).
+        batch_size: the population of trajectories, any shape, e.g. ``(2 * M, N)``.
+        seed: seed of the environment's own ``torch.Generator`` (None: a fresh random seed).
+        device: device of the buffers, specs and generator (default: the system's device).
+        dtype: torch.float32 or torch.float64 (default: the system's dtype).
+        noise: law of the dynamics noise w^x, w^u, e and of the driving noise of x0,
+            ``"gaussian"`` (default) or ``"rademacher"`` (±1 with probability ½); both have
+            zero mean and unit variance, so the closed forms of DESIGN.md §2 hold for either.
+            The policy noise ``action_noise`` is always standard normal.
+        common_random_numbers: k ≥ 1. Batch dim 0 (size B, divisible by k) is split into k
+            blocks of B/k, and element i of every block shares x0, every dynamics noise draw
+            and every ``action_noise`` draw (they are drawn for B/k and repeated).  With a 2M
+            batch and k = 2, trajectories i and i + M are an antithetic pair on common random
+            numbers: identical when their policies are identical.
+
+    Keys (``*bs`` = ``batch_size``):
+
+    - ``observation`` [*bs, m]: the state x.
+    - ``action_noise`` [*bs, n]: a standard-normal ε drawn by the environment at each reset and
+      step; :class:`~torch_lq.policy.GaussianLinearPolicy` samples u = −Kx + Lε with it, so the
+      environment's seed alone fixes every draw of a rollout.
+    - ``diverged`` [*bs, 1] (bool): the trajectory's state has left the representable range
+      (see below).
+    - ``action`` [*bs, n]: the input u (same dtype as the environment).
+    - ``reward`` [*bs, 1]: −(xᵀQx + uᵀRu).
+    - ``done`` / ``terminated`` [*bs, 1]: always False.  The problem has no terminal state;
+      truncate with ``rollout(max_steps=l, break_when_any_done=False)``, with
+      ``TransformedEnv(env, StepCounter(max_steps=l))`` or with a collector's
+      ``max_frames_per_traj``.
+
+    Reset: x0 = F z with F Fᵀ = X0 (Cholesky, or an eigen square root when X0 is singular)
+    and z drawn from ``noise``.  A given initial state is passed in the reset tensordict with
+    ``set_state=True``: ``env.reset(TensorDict(observation=x0, batch_size=env.batch_size),
+    set_state=True)`` or ``env.rollout(l, policy, tensordict=td, set_state=True)``
+    (the random x0 is still drawn and discarded, so the noise stream does not depend on it).
+    Partial resets through a ``"_reset"`` mask [*bs, 1] leave the other trajectories untouched.
+
+    Divergence: a trajectory whose next state has an entry larger in modulus than
+    :attr:`divergence_threshold` (finfo(dtype).max^¼: about 4e9 in float32 and 1e77 in float64)
+    is flagged in ``diverged``; from that step on its reward is −inf and its state stays at the
+    last value, so a rollout of an unstable gain yields an infinite cost, never NaN.  A NaN or
+    infinite state or action passed in raises a ValueError naming the key.
+
+    Seeding: the environment owns a ``torch.Generator`` on its device; ``set_seed(s)``
+    reseeds it, and two environments with the same seed and the same policy produce
+    identical rollouts.  ``env.to(device)`` re-creates the generator on the new device,
+    seeded with the last seed set.
+
+    Hot loops may bypass TensorDicts: :meth:`draw_initial_state`, :meth:`draw_noise`,
+    :meth:`draw_action_noise` and :meth:`step_tensors` are what ``_reset``/``_step`` use.
+
+    Examples:
+        >>> from torch_lq.policy import GaussianLinearPolicy
+        >>> env = LQEnv(LQSystem.paper(), batch_size=(8,), seed=0)
+        >>> policy = GaussianLinearPolicy(3, 1)
+        >>> rollout = env.rollout(5, policy, break_when_any_done=False)
+        >>> rollout.batch_size, rollout["next", "reward"].shape
+        (torch.Size([8, 5]), torch.Size([8, 5, 1]))
+    """
+
+    _supports_set_state = True
+
+    def __init__(self, system: LQSystem, *, batch_size: Sequence[int] | torch.Size = (), seed: int | None = 0,
+                 device=None, dtype: torch.dtype | None = None, noise: str = "gaussian",
+                 common_random_numbers: int = 1) -> None:
+        if not isinstance(system, LQSystem):
+            raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
+        if dtype is not None and dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        if noise not in NOISE_LAWS:
+            raise ValueError(f"noise must be one of {NOISE_LAWS}, got {noise!r}")
+        device = torch.device(device) if device is not None else system.device
+        super().__init__(batch_size=batch_size, device=device)
+        self._check_crn(common_random_numbers, self.batch_size, "batch_size")
+        self.system = system.to(device=self.device, dtype=dtype or system.dtype)
+        self.noise, self.common_random_numbers = noise, common_random_numbers
+        self._register_matrices(self.system)
+        self._make_spec()
+        self.set_seed(seed)
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def _check_crn(k, batch_size: torch.Size, name: str) -> None:
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"common_random_numbers must be a positive integer, got {k!r}")
+        if k > 1 and (len(batch_size) == 0 or batch_size[0] % k != 0):
+            raise ValueError(f"common_random_numbers={k} needs {name} dim 0 divisible by {k}, "
+                             f"got {name}={tuple(batch_size)}")
+
+    def _register_matrices(self, s: LQSystem) -> None:
+        """Buffers of the packed dynamics x' = [x, u, w^x⊗x, w^u⊗u, e] @ G and cost blockdiag(Q, R)."""
+        m, n = s.state_dim, s.action_dim
+        self.state_dim, self.action_dim = m, n
+        self.state_noise_dim, self.input_noise_dim = s.C.shape[0], s.D.shape[0]
+        self.additive_noise_dim = m if s.W is not None else 0
+        blocks = [s.A.mT, s.B.mT, s.C.mT.reshape(-1, m), s.D.mT.reshape(-1, m)]
+        if s.W is not None:
+            blocks.append(_psd_factor(s.W).mT)
+        self.register_buffer("dynamics_matrix", torch.cat(blocks, dim=0))
+        self.register_buffer("cost_matrix", torch.block_diag(s.Q, s.R))
+        self.register_buffer("initial_factor", _psd_factor(s.X0))
+
+    def _make_spec(self) -> None:
+        bs, dtype = self.batch_size, self.system.dtype
+        self.observation_spec = Composite(
+            observation=Unbounded((*bs, self.state_dim), dtype=dtype, device=self.device),
+            action_noise=Unbounded((*bs, self.action_dim), dtype=dtype, device=self.device),
+            diverged=Categorical(2, (*bs, 1), dtype=torch.bool, device=self.device),
+            shape=bs, device=self.device)
+        self.action_spec = Unbounded((*bs, self.action_dim), dtype=dtype, device=self.device)
+        self.reward_spec = Unbounded((*bs, 1), dtype=dtype, device=self.device)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.system.dtype
+
+    @property
+    def noise_dim(self) -> int:
+        """Width p + q + m_W of :meth:`draw_noise` (m_W = m with additive noise, else 0)."""
+        return self.state_noise_dim + self.input_noise_dim + self.additive_noise_dim
+
+    @property
+    def divergence_threshold(self) -> float:
+        """|x_i| above which a trajectory is flagged as diverged: finfo(dtype).max ** 0.25."""
+        return torch.finfo(self.dtype).max ** 0.25
+
+    # ------------------------------------------------------------------ randomness
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            seed = torch.Generator().seed()
+        self._seed = int(seed)
+        self.rng = torch.Generator(device=self.device)
+        self.rng.manual_seed(self._seed)
+
+    def to(self, device) -> "LQEnv":
+        """Move buffers and specs to ``device`` and re-create the generator there (seeded with the last seed)."""
+        previous = self.device
+        super().to(device)
+        if self.device != previous:
+            self.system = self.system.to(device=self.device)
+            self._set_seed(self._seed)
+        return self
+
+    def _draw(self, batch_shape: Sequence[int] | None, width: int, law: str) -> torch.Tensor:
+        """A [*batch_shape, width] draw of ``law``, shared across the common-random-number blocks."""
+        batch_shape = self.batch_size if batch_shape is None else torch.Size(batch_shape)
+        k = self.common_random_numbers
+        if k > 1:
+            self._check_crn(k, batch_shape, "batch_shape")
+            batch_shape = torch.Size((batch_shape[0] // k, *batch_shape[1:]))
+        shape = (*batch_shape, width)
+        if law == "gaussian":
+            z = torch.randn(shape, generator=self.rng, dtype=self.dtype, device=self.device)
+        else:
+            z = torch.randint(0, 2, shape, generator=self.rng, dtype=self.dtype, device=self.device) * 2 - 1
+        return z.repeat(k, *(1,) * (z.ndim - 1)) if k > 1 else z
+
+    def draw_noise(self, batch_shape: Sequence[int] | None = None) -> torch.Tensor:
+        """Dynamics noise [*batch_shape, p + q + m_W]: columns (w^x_1..p, w^u_1..q, e_1..m_W).
+
+        Drawn from the environment's generator with its noise law and common-random-number
+        rule (applied to dim 0 of ``batch_shape``, default the environment's batch size).
+        """
+        return self._draw(batch_shape, self.noise_dim, self.noise)
+
+    def draw_action_noise(self, batch_shape: Sequence[int] | None = None) -> torch.Tensor:
+        """Standard-normal policy noise ε [*batch_shape, n] (common-random-number rule as in draw_noise)."""
+        return self._draw(batch_shape, self.action_dim, "gaussian")
+
+    def draw_initial_state(self, batch_shape: Sequence[int] | None = None) -> torch.Tensor:
+        """x0 = F z [*batch_shape, m] with F Fᵀ = X0 and z from the noise law (so E[x0 x0ᵀ] = X0)."""
+        return self._draw(batch_shape, self.state_dim, self.noise) @ self.initial_factor.mT
+
+    # ------------------------------------------------------------------ dynamics
+    def step_tensors(self, x: torch.Tensor, u: torch.Tensor,
+                     noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step of DESIGN.md §1 on plain tensors: (x_{t+1} [..., m], reward [..., 1]).
+
+        ``x`` [..., m] and ``u`` [..., n] broadcast against each other; ``noise`` has the layout
+        of :meth:`draw_noise` (drawn from the environment's generator when None).  No
+        validation and no divergence guard: this is the pure function ``_step`` wraps.
+        """
+        if noise is None:
+            noise = self.draw_noise(torch.broadcast_shapes(x.shape[:-1], u.shape[:-1]))
+        p, q = self.state_noise_dim, self.input_noise_dim
+        if x.shape[:-1] != u.shape[:-1]:
+            batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+            x, u = x.expand(*batch, x.shape[-1]), u.expand(*batch, u.shape[-1])
+        features = [x, u]
+        if p:
+            features.append((noise[..., :p, None] * x[..., None, :]).flatten(-2))
+        if q:
+            features.append((noise[..., p:p + q, None] * u[..., None, :]).flatten(-2))
+        if self.additive_noise_dim:
+            features.append(noise[..., p + q:])
+        features = torch.cat(features, dim=-1)
+        xu = features[..., :self.state_dim + self.action_dim]
+        reward = -((xu @ self.cost_matrix) * xu).sum(-1, keepdim=True)
+        return features @ self.dynamics_matrix, reward
+
+    def _check_input(self, key: str, value: torch.Tensor | None, width: int, name: str) -> None:
+        expected = (*self.batch_size, width)
+        if value is None:
+            raise KeyError(f"the key {key!r} was not found in the input tensordict; LQEnv expects {name} "
+                           f"of shape {expected}")
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"{key!r} must be a tensor of shape {expected}, got {type(value).__name__}")
+        if value.shape != expected:
+            raise ValueError(f"{key!r} must have shape [*batch_size, {width}] = {expected}, got {tuple(value.shape)}")
+        if value.dtype != self.dtype:
+            raise TypeError(f"{key!r} must have dtype {self.dtype} (the environment's dtype), got {value.dtype}")
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        x, u = tensordict.get("observation", None), tensordict.get("action", None)
+        self._check_input("observation", x, self.state_dim, "the state x")
+        self._check_input("action", u, self.action_dim, "the input u")
+        diverged = tensordict.get("diverged", None)
+        x_next, reward = self.step_tensors(x, u, self.draw_noise())
+        bad = ~(x_next.abs().amax(-1, keepdim=True) <= self.divergence_threshold)   # NaN counts as bad
+        if diverged is not None:
+            bad = bad | diverged
+        if bad.any():
+            self._check_finite_where(bad if diverged is None else bad & ~diverged, x=x, u=u)
+            x_next = torch.where(bad, x, x_next)
+            reward = reward.masked_fill(bad, -math.inf)
+        done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(observation=x_next, action_noise=self.draw_action_noise(), diverged=bad,
+                          reward=reward, done=done, terminated=done.clone(),
+                          batch_size=self.batch_size, device=self.device)
+
+    @staticmethod
+    def _check_finite_where(rows: torch.Tensor, *, x: torch.Tensor, u: torch.Tensor) -> None:
+        """NaN/inf inputs (as opposed to a state that grew too large) in newly flagged rows are errors."""
+        rows = rows.squeeze(-1)
+        for key, value in (("observation", x), ("action", u)):
+            if not torch.isfinite(value[rows]).all():
+                raise ValueError(f"{key!r} has NaN or infinite entries; LQEnv needs a finite {key} of shape "
+                                 f"{tuple(value.shape)}")
+
+    def _reset(self, tensordict: TensorDictBase | None = None, *, set_state: bool = False,
+               **kwargs) -> TensorDictBase:
+        x0 = self.draw_initial_state()
+        if set_state:
+            given = tensordict.get("observation", None) if tensordict is not None else None
+            self._check_input("observation", given, self.state_dim, "the initial state x0 when set_state=True")
+            if not torch.isfinite(given).all():
+                raise ValueError("'observation' has NaN or infinite entries; the initial state must be finite")
+            x0 = given.clone()
+        done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(observation=x0, action_noise=self.draw_action_noise(), diverged=done.clone(),
+                          done=done, terminated=done.clone(), batch_size=self.batch_size, device=self.device)
+
+    def __repr__(self) -> str:
+        return (f"LQEnv(state_dim={self.state_dim}, action_dim={self.action_dim}, batch_size={tuple(self.batch_size)}, "
+                f"noise={self.noise!r}, common_random_numbers={self.common_random_numbers}, dtype={self.dtype}, "
+                f"device={self.device})")
