@@ -3,6 +3,11 @@ from torch_lq.system import LQSystem
 from torch_lq.policy import GaussianLinearPolicy
 from torch_lq.env import LQEnv
 from torch_lq.returns import discounted_cost, monte_carlo_cost
+from torch_lq.objectives import IPOLoss, RPGLoss
+from torch_lq.optim import NonPositiveDefiniteError, PolicyOptimizer
+from torch_lq.step_sizes import theoretical_step_sizes
 
 __version__ = "0.1.0"
-__all__ = ["LQSystem", "GaussianLinearPolicy", "LQEnv", "discounted_cost", "monte_carlo_cost", "__version__"]
+__all__ = ["LQSystem", "GaussianLinearPolicy", "LQEnv", "discounted_cost", "monte_carlo_cost",
+           "RPGLoss", "IPOLoss", "PolicyOptimizer", "NonPositiveDefiniteError", "theoretical_step_sizes",
+           "__version__"]
