@@ -144,7 +144,8 @@ class RPGLoss(ModelBasedLoss):
             E = M @ K - system.gamma * system.B.mT @ P @ system.A
             grad_K = 2 * E @ S                                    # ∇_K f
             direction_K = 2 * E if self.preconditioned else grad_K  # what K.grad receives
-            G = exact.gradient_Sigma(system, K, Sigma)            # ∇_Σ f (symmetric)
+            G = M - 0.5 * system.tau * torch.linalg.inv(Sigma) if system.tau > 0 else M
+            G = (G + G.mT) / (2 * (1 - system.gamma))             # ∇_Σ f = (M − (τ/2)Σ⁻¹)/(1 − γ)
         Sigma_theta = self.actor_network.raw_to_cholesky(L_raw)
         Sigma_theta = Sigma_theta @ Sigma_theta.mT
         surrogate = (direction_K * K_param).sum() + (G * Sigma_theta).sum()
