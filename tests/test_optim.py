@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from torch_lq import exact
+from torch_lq.cholesky import cholesky_gradient
 from torch_lq.objectives import RPGLoss
 from torch_lq.optim import LineSearchError, NonPositiveDefiniteError, PolicyOptimizer
 from torch_lq.policy import GaussianLinearPolicy
@@ -70,6 +71,33 @@ class TestStep:
         ref = PolicyOptimizer(ref_policy, lr_K=0.2, lr_Sigma=0.3)
         _set_grads(ref_policy, grad_K, G)
         torch.testing.assert_close((K_half, Sigma_half), ref.propose(1.0), rtol=1e-14, atol=1e-15)
+
+    def test_cholesky_gradient_input(self):
+        """An estimate of ∇_L f (what SB-RPG has) gives the same step as the Σ-gradient it came from."""
+        Sigma0, G = _spd(3), 0.1 * _sym(3)
+        policy = GaussianLinearPolicy(K=torch.zeros(3, 2), Sigma=Sigma0)
+        opt = PolicyOptimizer(policy, lr_K=0.1, lr_Sigma=0.3)
+        opt.set_cholesky_gradient(cholesky_gradient(G, policy.scale_tril.detach()))
+        torch.testing.assert_close(opt.sigma_gradient(), G, rtol=1e-12, atol=1e-13)
+        opt.step()
+        torch.testing.assert_close(policy.Sigma.detach(), Sigma0 - 0.3 * Sigma0 @ G @ Sigma0, rtol=1e-12, atol=1e-13)
+        with pytest.raises(ValueError, match="grad_L"):
+            opt.set_cholesky_gradient(torch.zeros(2, 2, dtype=F64))
+
+    def test_paper_pullback_option(self):
+        """pullback="paper": G = ½L⁻¹∇_L f; for diagonal L it halves G's off-diagonal (DESIGN.md §4.1)."""
+        G = 0.1 * _sym(3)
+        policy = GaussianLinearPolicy(K=torch.zeros(3, 1), Sigma=torch.eye(3))
+        opt = PolicyOptimizer(policy, lr_K=0.1, lr_Sigma=0.3, pullback="paper")
+        opt.set_cholesky_gradient(cholesky_gradient(G, torch.eye(3, dtype=F64)))
+        torch.testing.assert_close(opt.sigma_gradient(), G.tril(), rtol=1e-14, atol=1e-15)   # ½ L⁻¹ tril(2G L)
+        opt.step()
+        halved = G - 0.5 * (G.tril(-1) + G.triu(1))              # sym(tril G): off-diagonal halved
+        torch.testing.assert_close(policy.Sigma.detach(), torch.eye(3, dtype=F64) - 0.3 * halved,
+                                   rtol=1e-12, atol=1e-14)
+        assert opt.state_dict()["param_groups"][1]["pullback"] == "paper"
+        with pytest.raises(ValueError, match="pullback"):
+            PolicyOptimizer(policy, lr_K=0.1, lr_Sigma=0.1, pullback="exact")
 
     def test_missing_gradient_leaves_that_parameter(self):
         policy = GaussianLinearPolicy(K=torch.ones(2, 1), Sigma=_spd(2))

@@ -21,7 +21,7 @@ from typing import Callable
 
 import torch
 
-from torch_lq.cholesky import raw_to_cholesky_gradient, sigma_gradient
+from torch_lq.cholesky import paper_sigma_gradient, raw_to_cholesky_gradient, sigma_gradient
 from torch_lq.policy import GaussianLinearPolicy
 
 __all__ = ["NonPositiveDefiniteError", "LineSearchError", "LineSearchResult", "PolicyOptimizer"]
@@ -49,6 +49,9 @@ class LineSearchResult:
     rejected: int
 
 
+_PULLBACKS = {"cholesky": sigma_gradient, "paper": paper_sigma_gradient}
+
+
 def _check_lr(name: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
         raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
@@ -67,11 +70,13 @@ class PolicyOptimizer(torch.optim.Optimizer):
         Σ' = sym(Σ − η₂ Σ G Σ),   L_raw ← cholesky_to_raw(cholesky(Σ'))
 
     A parameter whose ``.grad`` is None is left alone.  Population dims [*pop] are handled
-    elementwise.
+    elementwise.  A caller holding an estimate of ∇_L f (SB-RPG) stores it with
+    :meth:`set_cholesky_gradient`.  ``pullback="paper"`` replaces the exact inverse by the paper's
+    G = ½ L⁻¹ ∇_L f (not symmetric; Σ' is symmetrised), kept to show its error (DESIGN.md §4.1).
 
     Two parameter groups, ``param_groups[0]`` = {K, ``lr`` = η₁, ``role`` = "K"} and
-    ``param_groups[1]`` = {L_raw, ``lr`` = η₂, ``role`` = "Sigma"}, so ``state_dict()`` holds the
-    step sizes and ``torch.optim.lr_scheduler`` schedulers act on both.
+    ``param_groups[1]`` = {L_raw, ``lr`` = η₂, ``role`` = "Sigma", ``pullback``}, so ``state_dict()``
+    holds the step sizes and ``torch.optim.lr_scheduler`` schedulers act on both.
 
     Failure: if the proposed K' or Σ' is not finite, or Σ' is not positive definite (its
     Cholesky factorisation fails), :class:`NonPositiveDefiniteError` is raised and **nothing is
@@ -81,6 +86,7 @@ class PolicyOptimizer(torch.optim.Optimizer):
         policy: the policy whose ``K`` and ``L_raw`` are updated in place.
         lr_K: η₁ ≥ 0.
         lr_Sigma: η₂ ≥ 0.
+        pullback: ``"cholesky"`` (exact, default) or ``"paper"``.
 
     Examples:
         >>> import torch
@@ -96,11 +102,15 @@ class PolicyOptimizer(torch.optim.Optimizer):
         True
     """
 
-    def __init__(self, policy: GaussianLinearPolicy, *, lr_K: float, lr_Sigma: float) -> None:
+    def __init__(self, policy: GaussianLinearPolicy, *, lr_K: float, lr_Sigma: float,
+                 pullback: str = "cholesky") -> None:
         if not isinstance(policy, GaussianLinearPolicy):
             raise TypeError(f"policy must be a GaussianLinearPolicy, got {type(policy).__name__}")
+        if pullback not in _PULLBACKS:
+            raise ValueError(f"pullback must be 'cholesky' or 'paper', got {pullback!r}")
         groups = [dict(params=[policy.K], lr=_check_lr("lr_K", lr_K), role="K"),
-                  dict(params=[policy.L_raw], lr=_check_lr("lr_Sigma", lr_Sigma), role="Sigma")]
+                  dict(params=[policy.L_raw], lr=_check_lr("lr_Sigma", lr_Sigma), role="Sigma",
+                       pullback=pullback)]
         super().__init__(groups, defaults={})
 
     # ------------------------------------------------------------------ step sizes
@@ -138,7 +148,21 @@ class PolicyOptimizer(torch.optim.Optimizer):
         if grad is None:
             return None
         L = GaussianLinearPolicy.raw_to_cholesky(self._L_raw)
-        return sigma_gradient(L, raw_to_cholesky_gradient(L, grad))
+        return _PULLBACKS[self.param_groups[1]["pullback"]](L, raw_to_cholesky_gradient(L, grad))
+
+    @torch.no_grad()
+    def set_cholesky_gradient(self, grad_L: torch.Tensor) -> None:
+        """Store a gradient with respect to L (lower triangular) as ``L_raw.grad``.
+
+        The inverse of :func:`~torch_lq.cholesky.raw_to_cholesky_gradient`: the strictly lower
+        triangle is kept and the diagonal multiplied by L_ii (∂L_ii/∂L_raw,ii = L_ii).
+        """
+        L_raw = self._L_raw
+        if grad_L.shape != L_raw.shape:
+            raise ValueError(f"grad_L must have the shape of L_raw, {tuple(L_raw.shape)}, got {tuple(grad_L.shape)}")
+        L_diag = GaussianLinearPolicy.raw_to_cholesky(L_raw).diagonal(dim1=-2, dim2=-1)
+        grad = grad_L.tril(-1) + torch.diag_embed(grad_L.diagonal(dim1=-2, dim2=-1) * L_diag)
+        L_raw.grad = grad.to(dtype=L_raw.dtype, device=L_raw.device)
 
     @torch.no_grad()
     def propose(self, scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
