@@ -19,25 +19,40 @@ import torch
 __all__ = ["LQSystem"]
 
 _KEYS = ("A", "B", "C", "D", "W", "Q", "R", "X0", "gamma", "tau")
-_OPTIONAL = ("C", "D", "W", "X0")
+_REQUIRED = ("A", "B", "Q", "R", "gamma")
+#: asymmetry allowed, relative to the largest entry: max|X − Xᵀ| ≤ _SYM_RTOL · max|X|
 _SYM_RTOL = 1e-8
+#: negative eigenvalues allowed in a PSD matrix, relative to its largest |eigenvalue| (float64)
 _PSD_RTOL = 1e-10
 
 
-def _as_tensor(name: str, value: Any, dtype: torch.dtype) -> torch.Tensor:
-    """Convert ``value`` to a real floating tensor, rejecting complex and non-numeric input."""
+def _as_tensor(name: str, value: Any, dtype: torch.dtype, device: torch.device | None = None) -> torch.Tensor:
+    """Convert ``value`` to a real floating tensor, rejecting complex and non-numeric input.
+
+    Raises:
+        TypeError: ``value`` is complex, boolean or not numeric (strings, None, mappings).
+        ValueError: ``value`` is a ragged nested list (not a rectangular array).
+    """
     if isinstance(value, torch.Tensor):
         tensor = value
     else:
+        if isinstance(value, (str, bytes)) or value is None:
+            raise TypeError(f"{name} must be a real numeric array, got {type(value).__name__}")
         try:  # via numpy, so that Python floats stay float64 (torch.as_tensor would make float32)
-            tensor = torch.from_numpy(np.array(value))
-        except (TypeError, ValueError, RuntimeError) as err:
-            raise TypeError(f"{name} must be a real numeric array, got {type(value).__name__}: {err}") from None
+            array = np.array(value)
+        except ValueError as err:
+            raise ValueError(f"{name} must be a rectangular numeric array (nested lists of equal length): "
+                             f"{err}") from None
+        if array.dtype.kind == "c":
+            raise TypeError(f"{name} must be real, got complex entries")
+        if array.dtype.kind not in "fiu":
+            raise TypeError(f"{name} must be a real numeric array, got entries of type {array.dtype}")
+        tensor = torch.from_numpy(array)
     if tensor.is_complex():
         raise TypeError(f"{name} must be real, got a complex tensor")
     if tensor.dtype == torch.bool or not (tensor.is_floating_point() or tensor.dtype in _INT_DTYPES):
         raise TypeError(f"{name} must be a real numeric array, got dtype {tensor.dtype}")
-    return tensor.to(dtype)
+    return tensor.to(device=device, dtype=dtype)
 
 
 _INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
@@ -52,13 +67,13 @@ def _check_matrix(name: str, value: torch.Tensor, shape: tuple[int, ...], expect
 
 
 def _noise_stack(name: str, value: Any, mat_shape: tuple[int, int], expected: str,
-                 dtype: torch.dtype) -> torch.Tensor:
+                 dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """A stack of noise matrices [k, *mat_shape]; None or an empty list gives k = 0."""
     if value is None:
-        return torch.zeros(0, *mat_shape, dtype=dtype)
-    tensor = _as_tensor(name, value, dtype)
+        return torch.zeros(0, *mat_shape, dtype=dtype, device=device)
+    tensor = _as_tensor(name, value, dtype, device)
     if tensor.numel() == 0:
-        return torch.zeros(0, *mat_shape, dtype=dtype)
+        return torch.zeros(0, *mat_shape, dtype=dtype, device=device)
     if tensor.ndim != 3 or tuple(tensor.shape[1:]) != mat_shape:
         raise ValueError(f"{name} must be a list of matrices of shape {expected} = (k, {mat_shape[0]}, "
                          f"{mat_shape[1]}), got {tuple(tensor.shape)}")
@@ -71,73 +86,94 @@ def _check_symmetric(name: str, value: torch.Tensor) -> None:
     scale = value.abs().max().clamp_min(torch.finfo(value.dtype).tiny)
     asym = (value - value.mT).abs().max()
     if asym > _SYM_RTOL * scale:
-        raise ValueError(f"{name} must be symmetric, got max |{name} - {name}ᵀ| / max|{name}| = {float(asym / scale):.3g}")
+        raise ValueError(f"{name} must be symmetric, got max |{name} - {name}ᵀ| / max|{name}| = "
+                         f"{float(asym / scale):.3g} > {_SYM_RTOL:g}")
 
 
 def _check_definite(name: str, value: torch.Tensor, *, strict: bool) -> None:
-    """Positive semidefinite (``strict=False``) or positive definite, relative to the scale."""
+    """Positive semidefinite (``strict=False``) or positive definite, relative to the scale.
+
+    PSD allows eigenvalues down to −rtol·max|λ|; PD requires λ_min > rtol·max|λ| (a matrix whose
+    smallest eigenvalue is at rounding level cannot be told apart from a singular one).  rtol is
+    ``_PSD_RTOL`` in float64 and grows with the machine epsilon of a lower precision.
+    """
     eig = torch.linalg.eigvalsh(value.double())
-    scale = float(eig.abs().max()) if eig.numel() else 0.0
-    floor = _PSD_RTOL * max(scale, 1.0)
-    if strict and not float(eig.min()) > 0:
-        raise ValueError(f"{name} must be positive definite, got smallest eigenvalue {float(eig.min()):.3g}")
-    if not strict and float(eig.min()) < -floor:
-        raise ValueError(f"{name} must be positive semidefinite, got smallest eigenvalue {float(eig.min()):.3g}")
+    scale = float(eig.abs().max())
+    rtol = max(_PSD_RTOL, 1000 * torch.finfo(value.dtype).eps)
+    smallest = float(eig.min())
+    if strict and not smallest > rtol * scale:
+        raise ValueError(f"{name} must be positive definite, got smallest eigenvalue {smallest:.3g} "
+                         f"(largest |eigenvalue| {scale:.3g})")
+    if not strict and smallest < -rtol * scale:
+        raise ValueError(f"{name} must be positive semidefinite, got smallest eigenvalue {smallest:.3g} "
+                         f"(largest |eigenvalue| {scale:.3g})")
+
+
+def _check_float_dtype(dtype: Any) -> torch.dtype:
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+    return dtype
 
 
 class LQSystem:
-    """A discounted, entropy-regularised LQ problem with multiplicative noise.
+    """A discounted, entropy-regularised LQ problem with multiplicative noise (DESIGN.md §1).
 
     Args:
-        A: state matrix, m×m.
-        B: input matrix, m×n.
-        C: state-multiplicative noise matrices, p×m×m (p may be 0).
-        D: input-multiplicative noise matrices, q×m×n (q may be 0).
+        A: state matrix, m×m (m ≥ 1).
+        B: input matrix, m×n (n ≥ 1).
         Q: state cost, m×m, symmetric ⪰ 0.
         R: input cost, n×n, symmetric ≻ 0.
         gamma: discount factor in (0, 1).
         tau: entropy temperature ≥ 0.
-        W: optional additive noise covariance, m×m, symmetric ⪰ 0.
+        C: state-multiplicative noise matrices, p×m×m (p may be 0; None means p = 0).
+        D: input-multiplicative noise matrices, q×m×n (q may be 0; None means q = 0).
+        W: optional additive noise covariance, m×m, symmetric ⪰ 0 (None: no additive noise).
         X0: initial second moment E[x0 x0ᵀ], m×m, symmetric ⪰ 0 (default I).
         dtype: floating dtype of the stored tensors (default float64).
 
+    All matrices live on the device of ``A``.  Symmetry is judged relative to each matrix's
+    largest entry, definiteness relative to its largest eigenvalue; the stored Q, R, W, X0 are
+    the symmetric parts of the inputs.
+
     Raises:
-        ValueError: a shape, finiteness, symmetry or definiteness check failed; the message
-            names the parameter and what was expected.
-        TypeError: an input was complex or not numeric.
+        ValueError: a shape, finiteness, symmetry or definiteness check failed, or gamma / tau
+            is out of range; the message names the parameter and what was expected.
+        TypeError: an input was complex, boolean or not numeric.
 
     Examples:
         >>> sys = LQSystem.paper()
         >>> sys.state_dim, sys.action_dim
         (1, 3)
+        >>> LQSystem(A=[[0.9]], B=[[1.0]], Q=[[1.0]], R=[[1.0]], gamma=0.9).C.shape
+        torch.Size([0, 1, 1])
     """
 
     def __init__(self, A, B, Q, R, gamma, tau=0.0, *, C=None, D=None, W=None, X0=None,
                  dtype: torch.dtype = torch.float64) -> None:
-        if dtype not in (torch.float32, torch.float64):
-            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        dtype = _check_float_dtype(dtype)
         A = _as_tensor("A", A, dtype)
-        if A.ndim != 2:
-            raise ValueError(f"A must be a 2-d m×m matrix, got ndim={A.ndim} and shape {tuple(A.shape)}")
+        device = A.device
+        if A.ndim != 2 or A.shape[0] == 0:
+            raise ValueError(f"A must be a 2-d m×m matrix with m ≥ 1, got ndim={A.ndim} and shape {tuple(A.shape)}")
         m = A.shape[0]
         _check_matrix("A", A, (m, m), "(m, m)")
-        B = _as_tensor("B", B, dtype)
+        B = _as_tensor("B", B, dtype, device)
         if B.ndim != 2 or B.shape[0] != m:
             raise ValueError(f"B must have shape (m, n) = ({m}, n), got {tuple(B.shape)}")
         n = B.shape[1]
         if n == 0:
             raise ValueError(f"B must have at least one column (n ≥ 1), got shape ({m}, 0)")
         _check_matrix("B", B, (m, n), "(m, n)")
-        C = _noise_stack("C", C, (m, m), "(p, m, m)", dtype)
-        D = _noise_stack("D", D, (m, n), "(q, m, n)", dtype)
-        Q = _as_tensor("Q", Q, dtype)
+        C = _noise_stack("C", C, (m, m), "(p, m, m)", dtype, device)
+        D = _noise_stack("D", D, (m, n), "(q, m, n)", dtype, device)
+        Q = _as_tensor("Q", Q, dtype, device)
         _check_matrix("Q", Q, (m, m), "(m, m)")
-        R = _as_tensor("R", R, dtype)
+        R = _as_tensor("R", R, dtype, device)
         _check_matrix("R", R, (n, n), "(n, n)")
-        X0 = torch.eye(m, dtype=dtype) if X0 is None else _as_tensor("X0", X0, dtype)
+        X0 = torch.eye(m, dtype=dtype, device=device) if X0 is None else _as_tensor("X0", X0, dtype, device)
         _check_matrix("X0", X0, (m, m), "(m, m)")
         if W is not None:
-            W = _as_tensor("W", W, dtype)
+            W = _as_tensor("W", W, dtype, device)
             _check_matrix("W", W, (m, m), "(m, m)")
         for name, mat in (("Q", Q), ("R", R), ("X0", X0), ("W", W)):
             if mat is not None:
@@ -153,24 +189,27 @@ class LQSystem:
         tau = self._scalar("tau", tau)
         if tau < 0.0:
             raise ValueError(f"tau must be ≥ 0, got {tau}")
-        self.A, self.B, self.C, self.D, self.W = A, B, C, D, W
+        self.A, self.B, self.C, self.D = A, B, C, D
         self.Q, self.R, self.X0 = (Q + Q.mT) / 2, (R + R.mT) / 2, (X0 + X0.mT) / 2
-        if W is not None:
-            self.W = (W + W.mT) / 2
+        self.W = None if W is None else (W + W.mT) / 2
         self.gamma, self.tau = gamma, tau
 
     @staticmethod
     def _scalar(name: str, value: Any) -> float:
-        if isinstance(value, bool) or isinstance(value, complex):
-            raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
+        """A finite real Python float; TypeError for bool, complex, strings and non-scalars."""
+        if isinstance(value, (bool, complex, str, bytes, np.bool_)) or value is None:
+            raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
         if isinstance(value, torch.Tensor):
-            if value.numel() != 1 or value.is_complex():
-                raise TypeError(f"{name} must be a real scalar, got a tensor of shape {tuple(value.shape)}")
+            if value.numel() != 1 or value.is_complex() or value.dtype == torch.bool:
+                raise TypeError(f"{name} must be a real scalar, got a {value.dtype} tensor of shape "
+                                f"{tuple(value.shape)}")
             value = value.item()
+        if isinstance(value, np.ndarray) and value.dtype.kind == "c":
+            raise TypeError(f"{name} must be a real number, got a complex array")
         try:
             value = float(value)
         except (TypeError, ValueError):
-            raise TypeError(f"{name} must be a real number, got {value!r}") from None
+            raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}") from None
         if not math.isfinite(value):
             raise ValueError(f"{name} must be finite, got {value}")
         return value
@@ -196,6 +235,8 @@ class LQSystem:
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "LQSystem":
         """A copy with every matrix on ``device`` and of ``dtype`` (each kept when None)."""
+        if dtype is not None:
+            _check_float_dtype(dtype)
         new = object.__new__(LQSystem)
         for name in ("A", "B", "C", "D", "W", "Q", "R", "X0"):
             value = getattr(self, name)
@@ -205,10 +246,10 @@ class LQSystem:
 
     def replace(self, **changes: Any) -> "LQSystem":
         """A validated copy with some parameters changed, e.g. ``sys.replace(tau=0.0)``."""
-        params = self.to_dict(as_lists=False)
         unknown = set(changes) - set(_KEYS)
         if unknown:
             raise ValueError(f"unknown LQSystem parameter(s) {sorted(unknown)}; expected some of {list(_KEYS)}")
+        params = self.to_dict(as_lists=False)
         params.update(changes)
         return LQSystem(**params, dtype=self.dtype).to(self.device)
 
@@ -222,15 +263,18 @@ class LQSystem:
         (column j of D)ᵀ u w^u_j, so D_j = (D[:, j])ᵀ (a 1×n matrix) and Σ_j D_jᵀD_j = D Dᵀ
         (DESIGN.md §1; the paper writes DᵀD, equal for its symmetric D).
         """
-        B = torch.as_tensor(B, dtype=dtype).reshape(1, -1)
+        B = _as_tensor("B", B, dtype).reshape(1, -1)
         n = B.shape[1]
-        D = torch.as_tensor(D, dtype=dtype)
+        D = _as_tensor("D", D, dtype)
         if D.shape != (n, n):
             raise ValueError(f"D must have shape (n, n) = ({n}, {n}) in the paper form, got {tuple(D.shape)}")
-        C = torch.as_tensor(C, dtype=dtype).reshape(-1, 1, 1)
-        return cls(A=torch.as_tensor(A, dtype=dtype).reshape(1, 1), B=B, C=C, D=D.mT.reshape(n, 1, n),
-                   Q=torch.as_tensor(Q, dtype=dtype).reshape(1, 1), R=R, gamma=gamma, tau=tau,
-                   X0=torch.as_tensor(X0, dtype=dtype).reshape(1, 1), dtype=dtype)
+        scalars = {name: _as_tensor(name, value, dtype) for name, value in (("A", A), ("C", C), ("Q", Q), ("X0", X0))}
+        for name, value in scalars.items():
+            if value.numel() != 1:
+                raise ValueError(f"{name} must be a scalar in the paper form, got shape {tuple(value.shape)}")
+        return cls(A=scalars["A"].reshape(1, 1), B=B, C=scalars["C"].reshape(1, 1, 1), D=D.mT.reshape(n, 1, n),
+                   Q=scalars["Q"].reshape(1, 1), R=R, gamma=gamma, tau=tau, X0=scalars["X0"].reshape(1, 1),
+                   dtype=dtype)
 
     @classmethod
     def paper(cls, *, dtype: torch.dtype = torch.float64) -> "LQSystem":
@@ -245,25 +289,21 @@ class LQSystem:
                noise_scale: float = 0.1, target_radius: float = 0.95, dtype=torch.float64) -> "LQSystem":
         """A random system whose zero gain is mean-square stable: ρ(γ𝓛_0) = ``target_radius``².
 
+        A and C are drawn, then scaled together by the one factor s that gives
+        ρ(γ s²(A⊗A + Σ C_i⊗C_i)) = target_radius² (the operator is homogeneous of degree 2 in s).
         Handy for tests and benchmarks; every draw comes from ``generator``.
         """
+        from torch_lq.exact import operator_radius  # exact imports this module
+
         m, n = state_dim, action_dim
         g = dict(generator=generator, dtype=torch.float64)
         A = torch.randn(m, m, **g) / math.sqrt(m)
         B = torch.randn(m, n, **g) / math.sqrt(m)
         C = noise_scale * torch.randn(state_noise, m, m, **g) / math.sqrt(m)
         D = noise_scale * torch.randn(input_noise, m, n, **g) / math.sqrt(m)
-        # scale A and C together until ρ(γ𝓛_0) hits the target
-        lo, hi = 0.0, 10.0
-        for _ in range(60):
-            s = (lo + hi) / 2
-            C_s = s * C
-            ops = torch.kron(s * A, s * A) + sum(torch.kron(c, c) for c in C_s)
-            if float(torch.linalg.eigvals(gamma * ops).abs().max()) < target_radius ** 2:
-                lo = s
-            else:
-                hi = s
-        A, C = lo * A, lo * C
+        rho = float(operator_radius(torch.cat([A.unsqueeze(0), C]))) * gamma
+        scale = target_radius / math.sqrt(rho)
+        A, C = scale * A, scale * C
         Mq = torch.randn(m, m, **g)
         Q = Mq @ Mq.mT / m + 0.1 * torch.eye(m, dtype=torch.float64)
         Mr = torch.randn(n, n, **g)
@@ -283,9 +323,9 @@ class LQSystem:
         unknown = [k for k in params if k not in _KEYS]
         if unknown:
             raise ValueError(f"unknown key {unknown[0]!r} in {source}; allowed keys are {', '.join(_KEYS)}")
-        missing = [k for k in ("A", "B", "Q", "R", "gamma") if k not in params]
+        missing = [k for k in _REQUIRED if params.get(k) is None]
         if missing:
-            raise ValueError(f"missing key {missing[0]!r} in {source}; required keys are A, B, Q, R, gamma")
+            raise ValueError(f"missing key {missing[0]!r} in {source}; required keys are {', '.join(_REQUIRED)}")
         kwargs = {k: v for k, v in params.items() if v is not None}
         return cls(**kwargs, dtype=dtype)
 
@@ -293,19 +333,17 @@ class LQSystem:
     def load(cls, path: str | Path, *, dtype=torch.float64) -> "LQSystem":
         """Read a ``.json`` or ``.toml`` file written by :meth:`save` or by hand."""
         path = Path(path)
+        suffix = path.suffix.lower()
+        if suffix not in (".json", ".toml"):
+            raise ValueError(f"system file {str(path)!r} must end in .json or .toml")
         try:
             text = path.read_text()
         except OSError as err:
             raise ValueError(f"cannot read system file {str(path)!r}: {err.strerror}") from None
         try:
-            if path.suffix.lower() == ".toml":
-                params = tomllib.loads(text)
-            elif path.suffix.lower() == ".json":
-                params = json.loads(text)
-            else:
-                raise ValueError(f"system file {str(path)!r} must end in .json or .toml")
+            params = tomllib.loads(text) if suffix == ".toml" else json.loads(text)
         except (json.JSONDecodeError, tomllib.TOMLDecodeError) as err:
-            raise ValueError(f"system file {str(path)!r} is not valid {path.suffix[1:].upper()}: {err}") from None
+            raise ValueError(f"system file {str(path)!r} is not valid {suffix[1:].upper()}: {err}") from None
         return cls.from_dict(params, source=f"file {str(path)!r}", dtype=dtype)
 
     def to_dict(self, *, as_lists: bool = True) -> dict[str, Any]:
