@@ -85,3 +85,21 @@ class TestEvaluate:
     def test_wrong_shape(self, policy_file):
         proc = run_cli("evaluate", "paper", "--policy", policy_file([[0.1, 0.2, 0.3]], torch.eye(3).tolist()))
         assert_usage_error(proc, "K")
+
+
+class TestTrain:
+    @pytest.mark.parametrize("algo, bound", [("rpg", 1e-9), ("ipo", 1e-12)])
+    def test_defaults_reach_optimum(self, algo, bound, tmp_path):
+        out = run_json("train", "paper", "--algo", algo, "--out", str(tmp_path))
+        assert {"K", "Sigma", "cost", "optimal_cost", "relative_error", "iterations", "wall_s"} <= set(out)
+        assert out["optimal_cost"] == pytest.approx(REFERENCE_COST, rel=1e-12)
+        assert out["relative_error"] <= bound
+        lines = (tmp_path / f"{algo}_curve.csv").read_text().splitlines()
+        assert lines[0].startswith("iteration,env_steps,cost") and len(lines) == out["iterations"] + 2
+
+    def test_step_too_large_is_reported(self):
+        proc = run_cli("train", "paper", "--algo", "rpg", "--lr-K", "0.9", "--lr-Sigma", "2.0", "--json")
+        assert_usage_error(proc, "line-search")
+
+    def test_unknown_algorithm(self):
+        assert_usage_error(run_cli("train", "paper", "--algo", "ppo"), "--algo")

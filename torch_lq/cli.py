@@ -198,6 +198,9 @@ def _positive_float(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="python -m torch_lq", description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=_positive_int, default=1,
+                        help="torch.set_num_threads (default 1: these problems are small, and extra "
+                             "threads mostly add contention)")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def command(name: str, help_text: str, func) -> argparse.ArgumentParser:
@@ -240,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        torch.set_num_threads(args.threads)
         result = args.func(args)
     except UsageError as err:
         print(str(err), file=sys.stderr)
