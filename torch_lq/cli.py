@@ -211,7 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
         return p
 
     p = command("solve", "solve the Riccati equation: P*, K*, Σ*, f*", _cmd_solve)
-    p.add_argument("--method", default="policy_iteration", choices=["policy_iteration", "value_iteration", "doubling"])
+    p.add_argument("--method", default="auto", choices=exact.METHODS, help="Riccati solver (default: auto)")
 
     p = command("evaluate", "exact cost, value matrix, state covariance and gradients of a policy", _cmd_evaluate)
     p.add_argument("--policy", required=True, metavar="POLICY", help="file with K (n×m) and Sigma (n×n)")
