@@ -1,0 +1,269 @@
+"""Exact scoring of a TorchRL agent's linear-Gaussian policy on an LQ system (DESIGN.md §2).
+
+LQEnv has what no other benchmark environment has: the exact cost f(K, Σ) of every Gaussian
+linear policy u ~ N(−Kx, Σ) and the optimum f* (Riccati).  :class:`ExactEvaluator` is the hook
+a training loop calls every k iterations: it reads the agent's current (K, Σ) and reports
+
+- ``cost`` = f(K, Σ) = tr(P_K X0) + q_{K,Σ} (:func:`torch_lq.exact.cost`; +inf if K is not
+  admissible), ``gap`` = f − f*, ``rel_gap`` = (f − f*)/|f*|, ``K_error`` = ‖K − K*‖_F,
+  ``Sigma_error`` = ‖Σ − Σ*‖_F, ``admissible`` and ``spectral_radius`` = ρ(γ𝓛_K): exact
+  numbers, no Monte Carlo;
+- for comparison, the agent's own Monte Carlo estimates from ``rollouts`` trajectories of
+  ``horizon`` steps in :class:`~torch_lq.env.LQEnv`, driven by the agent's actor itself (not
+  by a policy rebuilt from (K, Σ), so an error in reading (K, Σ) shows up as a disagreement):
+  ``mc_return`` = mean Σ_{t<l} γ^t r_t (the discounted return the agent maximises, reward
+  r_t = −(x_tᵀQx_t + u_tᵀRu_t)), ``mc_cost`` = mean Σ_{t<l} γ^t (−r_t + τ log π(u_t|x_t)) and
+  its standard error ``mc_cost_se``, next to ``truncated_cost`` = f^{(l)}(K, Σ), the exact
+  expectation of that same l-step sum (:func:`torch_lq.exact.truncated_cost`), so the Monte
+  Carlo comparison carries no truncation error.  ``cost − truncated_cost`` is the tail t ≥ l.
+
+Nothing here is NaN: a non-admissible K gives cost = gap = +inf, and a rollout whose state
+diverged gives mc_cost = mc_cost_se = +inf and mc_return = −inf.
+
+Examples:
+    >>> from torch_lq.system import LQSystem
+    >>> from torch_lq.policy import GaussianLinearPolicy
+    >>> system = LQSystem.paper()
+    >>> evaluator = ExactEvaluator(system, every=10, rollouts=500, seed=0)
+    >>> row = evaluator(GaussianLinearPolicy(3, 1), iteration=0, env_steps=0)
+    >>> round(row["gap"], 4), row["admissible"]
+    (4.956, True)
+    >>> evaluator(GaussianLinearPolicy(3, 1), iteration=3) is None    # not a multiple of ``every``
+    True
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torch_lq import exact
+from torch_lq.env import LQEnv
+from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.returns import discounted_cost
+from torch_lq.system import LQSystem
+
+__all__ = ["EVALUATION_COLUMNS", "ExactEvaluator", "exact_metrics", "linear_gaussian_parameters"]
+
+#: The keys of every evaluation row, in order.
+EVALUATION_COLUMNS = ("iteration", "env_steps", "cost", "gap", "rel_gap", "K_error", "Sigma_error", "admissible",
+                      "spectral_radius", "truncated_cost", "mc_cost", "mc_cost_se", "mc_return", "horizon")
+
+#: Relative tolerance of the linearity checks in :func:`linear_gaussian_parameters`, in units of eps(dtype).
+_LINEARITY_EPS = 1e4
+
+
+def _covariance(dist: torch.distributions.Distribution) -> torch.Tensor:
+    """The covariance [B, n, n] of a batch of action distributions (full or diagonal)."""
+    cov = getattr(dist, "covariance_matrix", None)
+    if cov is not None:
+        return cov
+    try:
+        variance = dist.variance
+    except NotImplementedError:
+        variance = None
+    if variance is None:
+        raise TypeError(f"the actor's distribution {type(dist).__name__} has neither covariance_matrix nor variance; "
+                        "a Gaussian (MultivariateNormal, Normal or Independent(Normal)) is needed")
+    return torch.diag_embed(variance)
+
+
+def linear_gaussian_parameters(actor, system: LQSystem, *, in_key="observation") -> tuple[torch.Tensor, torch.Tensor]:
+    """(K, Σ) of an actor whose policy is u ~ N(−Kx, Σ), in the system's dtype and device.
+
+    Accepts:
+
+    - a :class:`~torch_lq.policy.GaussianLinearPolicy` without population dims: K and Σ = LLᵀ
+      are read from its parameters;
+    - any other TensorDict actor with a ``get_dist(tensordict)`` method (TorchRL's
+      ``ProbabilisticActor``, a ``ProbabilisticTensorDictSequential``, ...) whose distribution
+      at a state x has a mean that is linear in x (no bias) and a covariance that does not
+      depend on x: ``MultivariateNormal`` (e.g. ``scale_tril`` from a state-independent
+      parameter), ``Normal`` or ``Independent(Normal)`` (diagonal Σ), for instance
+      ``nn.Linear(m, n, bias=False)`` followed by ``AddStateIndependentNormalScale``.  The
+      weights are read by evaluating the distribution at x = 0, at the unit vectors e_i
+      (K[:, i] = −mean(e_i)) and at one more state, and the reading is checked: a bias, a
+      nonlinear mean (a tanh squashing, an MLP) or a state-dependent covariance raises.
+
+    Args:
+        actor: the agent's policy module.
+        system: the LQ system (for m, n, dtype and device).
+        in_key: the key of the state x read by a ``get_dist`` actor.
+
+    Raises:
+        TypeError: the actor has no ``get_dist`` or its distribution is not Gaussian.
+        ValueError: the actor's policy is not of the form N(−Kx, Σ) (shape, bias,
+            nonlinearity or state dependence, each named in the message).
+    """
+    m, n = system.state_dim, system.action_dim
+    if isinstance(actor, GaussianLinearPolicy):
+        if actor.K.ndim != 2:
+            raise ValueError(f"the GaussianLinearPolicy must be a single policy, got K of shape {tuple(actor.K.shape)} "
+                             "(population dims are not supported)")
+        if actor.K.shape != (n, m):
+            raise ValueError(f"the policy's K has shape {tuple(actor.K.shape)}, the system needs (n, m) = {(n, m)}")
+        with torch.no_grad():
+            return (actor.K.detach().to(system.device, system.dtype),
+                    actor.Sigma.detach().to(system.device, system.dtype))
+    if not callable(getattr(actor, "get_dist", None)):
+        raise TypeError(f"actor must be a GaussianLinearPolicy or have a get_dist(tensordict) method, "
+                        f"got {type(actor).__name__}")
+    return _probe(actor, system, in_key)
+
+
+def _actor_dtype(actor) -> tuple[torch.dtype, torch.device | None]:
+    for p in actor.parameters():
+        if p.is_floating_point():
+            return p.dtype, p.device
+    return torch.get_default_dtype(), None
+
+
+def _probe(actor, system: LQSystem, in_key) -> tuple[torch.Tensor, torch.Tensor]:
+    """Read (K, Σ) from a ``get_dist`` actor at x = 0, e_1..e_m and a check point; verify linearity."""
+    m, n = system.state_dim, system.action_dim
+    dtype, device = _actor_dtype(actor)
+    check = torch.linspace(-1.0, 1.5, m, dtype=dtype, device=device) + 0.25
+    x = torch.cat([torch.zeros(1, m, dtype=dtype, device=device), torch.eye(m, dtype=dtype, device=device),
+                   check[None]])
+    with torch.no_grad():
+        try:
+            dist = actor.get_dist(TensorDict({in_key: x}, batch_size=[m + 2]))
+        except RuntimeError as err:
+            raise ValueError(f"the actor could not act on states of shape [B, m] = [{m + 2}, {m}] under the key "
+                             f"{in_key!r}: {err}") from err
+        try:
+            mean = dist.mean.detach()
+        except NotImplementedError:
+            raise ValueError(f"the actor's distribution {type(dist).__name__} has no closed-form mean (a squashed "
+                             "TanhNormal?): it is not linear in the state, not a Gaussian linear policy") from None
+        cov = _covariance(dist).detach()
+    if mean.shape != (m + 2, n) or cov.shape != (m + 2, n, n):
+        raise ValueError(f"the actor's distribution must have event shape (n,) = ({n},) for states [B, m] = "
+                         f"[B, {m}]; got mean of shape {tuple(mean.shape)} for B = {m + 2}")
+    tol = _LINEARITY_EPS * torch.finfo(mean.dtype).eps
+    scale = 1.0 + float(mean.abs().max())
+    if float(mean[0].abs().max()) > tol * scale:
+        raise ValueError(f"the actor's mean at x = 0 is {mean[0].tolist()}, not 0: an affine policy u = −Kx + b is "
+                         "not of the form N(−Kx, Σ) that the exact cost covers")
+    K = -mean[1:m + 1].mT
+    if float((mean[-1] + K @ check).abs().max()) > tol * scale:
+        raise ValueError("the actor's mean is not linear in the state (mean(x) ≠ −Kx at a check point); "
+                         "an MLP or a squashed (tanh) mean is not a Gaussian linear policy")
+    cov_scale = float(cov.abs().max())
+    if float((cov - cov[:1]).abs().max()) > tol * max(cov_scale, torch.finfo(cov.dtype).tiny):
+        raise ValueError("the actor's covariance depends on the state; a Gaussian linear policy has a "
+                         "state-independent Σ")
+    Sigma = (cov[0] + cov[0].mT) / 2
+    return K.to(system.device, system.dtype), Sigma.to(system.device, system.dtype)
+
+
+def exact_metrics(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor,
+                  optimum: exact.RiccatiSolution) -> dict:
+    """The exact part of an evaluation row: cost, gap, rel_gap, K_error, Sigma_error, admissible, spectral_radius.
+
+    ``cost`` is :func:`torch_lq.exact.cost` (+inf where K is not admissible, then ``gap`` and
+    ``rel_gap`` are +inf too); errors are Frobenius norms (not squared).
+    """
+    with torch.no_grad():
+        f = float(exact.cost(system, K, Sigma))
+        gap = f - optimum.cost
+        rel = gap / abs(optimum.cost) if optimum.cost != 0 else (math.inf if gap > 0 else 0.0)
+        return dict(cost=f, gap=gap, rel_gap=rel,
+                    K_error=float(torch.linalg.matrix_norm(K - optimum.K)),
+                    Sigma_error=float(torch.linalg.matrix_norm(Sigma - optimum.Sigma)),
+                    admissible=bool(exact.is_admissible(system, K)),
+                    spectral_radius=float(exact.spectral_radius(system, K)))
+
+
+def _finite_or(value: float, fallback: float) -> float:
+    return value if math.isfinite(value) else fallback
+
+
+class ExactEvaluator:
+    """An evaluation hook: exact f(K, Σ), f − f*, ‖K − K*‖_F, ‖Σ − Σ*‖_F and a Monte Carlo return.
+
+    Call it in the training loop, ``row = evaluator(actor, iteration=i, env_steps=frames)``;
+    it evaluates when ``iteration % every == 0`` (or ``force=True``) and returns the row (a
+    dict with the keys of :data:`EVALUATION_COLUMNS`, also appended to :attr:`history` and sent
+    to ``logger.log_metrics`` under ``eval/``), and returns None otherwise.  The columns are
+    described in the module docstring; ``actor`` is anything
+    :func:`linear_gaussian_parameters` accepts.
+
+    Args:
+        system: the LQ system the agent is trained on.
+        every: evaluate every ``every`` iterations.
+        rollouts: number of Monte Carlo trajectories (≥ 2).
+        horizon: their length l (default: the smallest l with γ^l ≤ 1e-6).
+        seed: seed of the evaluation environment, re-applied at every evaluation (the same
+            x0 and noise each time, so successive Monte Carlo numbers differ only through the
+            policy).  An actor that draws its own noise (a ``ProbabilisticActor`` ignores the
+            environment's ``action_noise``) samples from the global RNG, which is seeded with
+            ``seed`` inside ``torch.random.fork_rng`` so the training's RNG stream is untouched.
+        optimum: the Riccati solution (default: ``exact.solve_riccati(system)``).
+        logger: a TorchRL logger (e.g. ``CSVLogger``) or None.
+        in_key: the actor's state key.
+        dtype: dtype of the evaluation environment, which must match the actor's action
+            (default: the system's dtype).
+    """
+
+    def __init__(self, system: LQSystem, *, every: int = 1, rollouts: int = 1000, horizon: int | None = None,
+                 seed: int = 0, optimum: exact.RiccatiSolution | None = None, logger=None,
+                 in_key="observation", dtype: torch.dtype | None = None) -> None:
+        if not isinstance(system, LQSystem):
+            raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
+        for name, value, low in (("every", every, 1), ("rollouts", rollouts, 2)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+        if horizon is None:
+            horizon = max(1, math.ceil(math.log(1e-6) / math.log(system.gamma)))
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        self.system, self.every, self.rollouts, self.horizon, self.seed = system, every, rollouts, horizon, seed
+        self.optimum = exact.solve_riccati(system) if optimum is None else optimum
+        self.logger, self.in_key = logger, in_key
+        self.env = LQEnv(system, batch_size=(rollouts,), seed=seed, dtype=dtype)
+        self.history: list[dict] = []
+
+    def __call__(self, actor, *, iteration: int, env_steps: int = 0, force: bool = False) -> dict | None:
+        if not force and iteration % self.every != 0:
+            return None
+        return self.evaluate(actor, iteration=iteration, env_steps=env_steps)
+
+    def evaluate(self, actor, *, iteration: int = 0, env_steps: int = 0) -> dict:
+        """One row, whatever the iteration (see the class docstring)."""
+        K, Sigma = linear_gaussian_parameters(actor, self.system, in_key=self.in_key)
+        row = dict(iteration=int(iteration), env_steps=int(env_steps))
+        row.update(exact_metrics(self.system, K, Sigma, self.optimum))
+        with torch.no_grad():
+            truncated = float(exact.truncated_cost(self.system, K, Sigma, self.horizon))
+        row["truncated_cost"] = _finite_or(truncated, math.inf)
+        row.update(self.monte_carlo(actor))
+        row["horizon"] = self.horizon
+        self.history.append(row)
+        if self.logger is not None:
+            self.logger.log_metrics({f"eval/{k}": float(v) for k, v in row.items()
+                                     if k not in ("iteration", "env_steps")}, step=int(env_steps))
+        return row
+
+    def monte_carlo(self, actor) -> dict:
+        """mc_cost, mc_cost_se and mc_return of the actor from ``rollouts`` × ``horizon`` steps."""
+        self.env.set_seed(self.seed)
+        devices = [] if self.env.device.type == "cpu" else [self.env.device]
+        with torch.no_grad(), torch.random.fork_rng(devices=devices), set_exploration_type(ExplorationType.RANDOM):
+            torch.manual_seed(self.seed)
+            rollout = self.env.rollout(self.horizon, actor, break_when_any_done=False)
+            log_prob = actor.get_dist(rollout.select(self.in_key).clone()).log_prob(rollout["action"]).detach()
+        rollout.set("_eval_log_prob", log_prob)
+        gamma, tau = self.system.gamma, self.system.tau
+        costs = discounted_cost(rollout, gamma, tau, log_prob_key="_eval_log_prob")
+        returns = discounted_cost(rollout, gamma, 0.0).neg()
+        if not bool(torch.isfinite(costs).all()):
+            return dict(mc_cost=math.inf, mc_cost_se=math.inf, mc_return=-math.inf)
+        return dict(mc_cost=float(costs.mean()), mc_cost_se=float(costs.std() / math.sqrt(self.rollouts)),
+                    mc_return=float(returns.mean()))
+
+    def __repr__(self) -> str:
+        return (f"ExactEvaluator(every={self.every}, rollouts={self.rollouts}, horizon={self.horizon}, "
+                f"seed={self.seed}, f*={self.optimum.cost:.6g})")
