@@ -492,6 +492,22 @@ class TestLargeStateDimension:
         with pytest.raises(UnstableGainError, match="not admissible"):
             exact.value_matrix(system20, K)
 
+    @pytest.mark.parametrize("target", [0.9999, 1.0001])
+    def test_certificate_and_arnoldi_near_the_boundary(self, target):
+        """random() scales A, C so that ρ(γ𝓛_0) = target² exactly; the certificate (is_admissible)
+        and Arnoldi (spectral_radius) must both get the side of 1 right at ρ = 1 ± 2e-4."""
+        system = LQSystem.random(20, 6, generator=torch.Generator().manual_seed(20), state_noise=2, input_noise=1,
+                                 target_radius=target)
+        K = torch.zeros(6, 20, dtype=torch.float64)
+        assert float(exact.spectral_radius(system, K)) == pytest.approx(target**2, rel=1e-9)
+        assert bool(exact.is_admissible(system, K)) == (target < 1)
+
+    def test_autograd_through_the_large_path(self, system20):
+        K, Sigma = _policy(system20, 13, scale=0.01)
+        K.requires_grad_(True)
+        (gK,) = torch.autograd.grad(exact.cost(system20, K, Sigma), K)
+        assert_rel(exact.gradient_K(system20, K.detach(), Sigma), gK, 1e-10)
+
     def test_noise_free_against_scipy_lyapunov(self):
         system = LQSystem.random(24, 5, generator=torch.Generator().manual_seed(24), state_noise=0, input_noise=0,
                                  tau=0.1)
