@@ -175,6 +175,15 @@ class TestReadingActors:
         torch.testing.assert_close(K_read, K, rtol=1e-6, atol=1e-7)
         torch.testing.assert_close(Sigma_read, Sigma, rtol=1e-5, atol=1e-7)
 
+    def test_float32_actor_in_a_float32_evaluation_env(self, paper_system):
+        K, Sigma = _policy_for(paper_system, 12)
+        evaluator = ExactEvaluator(paper_system, rollouts=4000, horizon=12, seed=2, dtype=torch.float32)
+        row = evaluator(_mvn_actor(K.float(), Sigma.float()), iteration=0)
+        assert row["cost"] == pytest.approx(float(exact.cost(paper_system, K, Sigma)), rel=1e-5)
+        assert abs(row["mc_cost"] - row["truncated_cost"]) < 5 * row["mc_cost_se"]
+        with pytest.raises(TypeError, match="dtype"):   # a float32 actor in the default float64 env
+            ExactEvaluator(paper_system, rollouts=16)(_mvn_actor(K.float(), Sigma.float()), iteration=0)
+
     def test_affine_actor_is_rejected(self, paper_system):
         K, Sigma = _policy_for(paper_system, 9)
         with pytest.raises(ValueError, match="affine"):

@@ -113,17 +113,19 @@ def linear_gaussian_parameters(actor, system: LQSystem, *, in_key="observation")
     return _probe(actor, system, in_key)
 
 
-def _actor_dtype(actor) -> tuple[torch.dtype, torch.device | None]:
+def _actor_dtype(actor) -> tuple[torch.dtype | None, torch.device | None]:
+    """dtype and device of the actor's first floating parameter, (None, None) if it has none."""
     for p in actor.parameters():
         if p.is_floating_point():
             return p.dtype, p.device
-    return torch.get_default_dtype(), None
+    return None, None
 
 
 def _probe(actor, system: LQSystem, in_key) -> tuple[torch.Tensor, torch.Tensor]:
     """Read (K, Σ) from a ``get_dist`` actor at x = 0, e_1..e_m and a check point; verify linearity."""
     m, n = system.state_dim, system.action_dim
     dtype, device = _actor_dtype(actor)
+    dtype, device = dtype or system.dtype, device or system.device
     check = torch.linspace(-1.0, 1.5, m, dtype=dtype, device=device) + 0.25
     x = torch.cat([torch.zeros(1, m, dtype=dtype, device=device), torch.eye(m, dtype=dtype, device=device),
                    check[None]])
@@ -249,6 +251,10 @@ class ExactEvaluator:
 
     def monte_carlo(self, actor) -> dict:
         """mc_cost, mc_cost_se and mc_return of the actor from ``rollouts`` × ``horizon`` steps."""
+        dtype, _ = _actor_dtype(actor)
+        if dtype is not None and dtype != self.env.dtype:
+            raise TypeError(f"the actor's parameters are {dtype} but the evaluation environment is {self.env.dtype}; "
+                            f"pass dtype={dtype} to ExactEvaluator")
         self.env.set_seed(self.seed)
         devices = [] if self.env.device.type == "cpu" else [self.env.device]
         with torch.no_grad(), torch.random.fork_rng(devices=devices), set_exploration_type(ExplorationType.RANDOM):
