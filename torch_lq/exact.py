@@ -213,6 +213,7 @@ def _arnoldi_radius(F: torch.Tensor, *, tol: float, max_dim: int) -> torch.Tenso
     (classical Gram–Schmidt twice, no restarts; Ritz values checked at growing intervals)."""
     m = F.shape[-1]
     dim = min(max_dim, m * (m + 1) // 2)
+    tol = _effective_tol(tol, F.dtype)
     V = F.new_zeros(dim + 1, m, m)
     H = F.new_zeros(dim + 1, dim)
     V[0] = torch.eye(m, dtype=F.dtype, device=F.device) / math.sqrt(m)
