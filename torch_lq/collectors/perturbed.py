@@ -1,0 +1,410 @@
+"""SB-RPG's perturbed rollouts (paper Algorithm 1, DESIGN.md §3) as a TorchRL collector.
+
+Each batch evaluates M random perturbations of the current policy (K, Σ = L Lᵀ):
+
+- ``two_point`` (default): U_i uniform on the Frobenius sphere ‖U‖ = r₁ in R^{n×m} and V_i uniform
+  on the sphere ‖V‖ = r₂ among lower-triangular n×n matrices; 4M rollouts in the block layout
+  ``[K+U_i, K−U_i, (K, L+V_i), (K, L−V_i)]``, where the four rollouts of each i share x₀ and every
+  noise draw (common random numbers, ``LQEnv(common_random_numbers=4)``), so each ± pair is an
+  antithetic pair whose cost difference carries no noise that the perturbation did not cause.
+- ``one_point`` (the paper's): 2M rollouts ``[K+U_i, (K, L+V_i)]`` on independent noise.
+
+Design (why a :class:`~torchrl.collectors.BaseCollector` subclass and not a stock ``Collector``
+over an environment that carries the perturbation in its state): the stock collector steps the
+environment through TensorDicts, about 100–200 µs of Python per step (notes §1), which alone
+would take most of the 10 s budget of a 4·10⁶-step run.  Here one batch is a pure-tensor loop over
+:meth:`LQEnv.step_tensors <torch_lq.env.LQEnv.step_tensors>` (:func:`rollout_statistics`), about
+0.4 µs per transition at M = 100, and the collector still presents the standard interface: it
+iterates, counts ``frames_per_batch``/``total_frames`` in environment steps, yields TensorDicts in
+TorchRL's frames layout ``[rollouts, time]``, has ``set_seed``/``state_dict``/``load_state_dict``/
+``update_policy_weights_``/``shutdown``, and it runs as the ``collector_class`` of TorchRL's
+``MultiSyncCollector`` (it accepts, and ignores where they do not apply, the options that the
+worker processes pass to their inner collector).
+"""
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from typing import Callable, Iterator, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.collectors import BaseCollector
+from torchrl.envs import EnvBase
+
+from torch_lq.env import LQEnv
+from torch_lq.policy import GaussianLinearPolicy
+
+__all__ = ["ESTIMATORS", "DEFAULT_RADIUS", "PerturbedRolloutCollector", "rollout_statistics",
+           "sphere_perturbations", "crn_blocks"]
+
+#: The zeroth-order gradient estimators: antithetic on common random numbers, and the paper's.
+ESTIMATORS = ("two_point", "one_point")
+
+#: Default smoothing radius r₁ = r₂ of each estimator.  With common random numbers the two-point
+#: estimate's variance does not grow as r shrinks, so r only sets the smoothing bias (a relative
+#: cost error of ~1e-6 at r = 0.02 on the paper's system); the one-point estimate's variance grows
+#: like (d f / r)², so it needs a larger r, paid for in bias.
+DEFAULT_RADIUS = {"two_point": 0.02, "one_point": 0.1}
+
+# TorchRL collector options that MultiSyncCollector's workers pass to their inner collector and that
+# mean nothing for this collector (it resets every rollout, runs on the env's device, never samples
+# random actions and keeps no trajectory pool).  The ones that would change the output are checked.
+_WORKER_OPTIONS = frozenset({
+    "reset_at_each_iter", "storing_device", "env_device", "policy_device", "device", "exploration_type",
+    "reset_when_done", "return_same_td", "interruptor", "set_truncated", "use_buffers", "extend_buffer",
+    "traj_pool", "trust_policy", "compile_policy", "cudagraph_policy", "no_cuda_sync", "init_random_frames",
+    "auto_register_policy_transforms", "track_policy_version", "compact_obs", "split_trajs", "replay_buffer",
+    "trajs_per_batch", "trajs_per_write",
+})
+
+
+def crn_blocks(estimator: str) -> int:
+    """Number of rollout blocks per perturbation index i: 4 for ``two_point``, 2 for ``one_point``."""
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    return 4 if estimator == "two_point" else 2
+
+
+def sphere_perturbations(count: int, shape: Sequence[int], radius: float, *, generator: torch.Generator,
+                         dtype: torch.dtype = torch.float64, device=None,
+                         lower_triangular: bool = False) -> torch.Tensor:
+    """``count`` matrices [count, *shape] uniform on the Frobenius sphere of radius ``radius``.
+
+    With ``lower_triangular=True`` the sphere is that of the subspace of lower-triangular n×n
+    matrices (dimension n(n+1)/2), as for the perturbations V of the Cholesky factor.  A normalised
+    standard Gaussian is uniform on the sphere, so every draw comes from ``generator``.
+    """
+    Z = torch.randn(count, *shape, generator=generator, dtype=dtype, device=device)
+    if lower_triangular:
+        Z = Z.tril()
+    norms = Z.flatten(1).norm(dim=1).clamp_min(torch.finfo(dtype).tiny)
+    return Z * (radius / norms).view(-1, *(1,) * len(shape))
+
+
+def rollout_statistics(env: LQEnv, K: torch.Tensor, L: torch.Tensor, *, horizon: int, gamma: float, tau: float,
+                       store_rollouts: bool = False) -> dict[str, torch.Tensor]:
+    """Roll out one policy per batch element for ``horizon`` steps: the hot loop of SB-RPG.
+
+    The policy of element b is u = −K_b x + L_b ε (ε = the environment's ``action_noise``, as in
+    :class:`~torch_lq.policy.GaussianLinearPolicy`), so Σ_b = L_b L_bᵀ; L_b need only be lower
+    triangular with a non-zero diagonal (log π uses log|L_ii|, valid for either sign).
+
+    Args:
+        env: an :class:`~torch_lq.env.LQEnv` with batch size (B,); its generator supplies x₀ and
+            every noise draw, with its common-random-number rule.
+        K: gains [B, n, m] (or broadcastable).
+        L: Cholesky factors [B, n, n] (or broadcastable).
+        horizon: rollout length l.
+        gamma: discount γ.
+        tau: temperature τ of the entropy term τ log π(u|x), which the learner adds itself.
+        store_rollouts: also return the raw per-step tensors.
+
+    Returns:
+        ``discounted_cost`` [B, l] = γ^t (x_tᵀQx_t + u_tᵀRu_t + τ log π(u_t|x_t)) and
+        ``discounted_state_moment`` [B, l, m, m] = γ^t x_t x_tᵀ, whose sums over t are each rollout's
+        f̂ and S_i of Algorithm 1.  With ``store_rollouts``: ``observation`` [B, l, m], ``action``
+        [B, l, n], ``action_noise`` [B, l, n], ``action_log_prob`` [B, l], ``reward`` [B, l, 1] and
+        ``next_observation`` [B, l, m].  A rollout whose state overflowed has +inf (never NaN)
+        in its ``discounted_cost``.
+    """
+    B = env.batch_size[0]
+    m, n = env.state_dim, env.action_dim
+    dtype, device = env.dtype, env.device
+    K, L = K.to(dtype), L.to(dtype)
+    log_norm = L.diagonal(dim1=-2, dim2=-1).abs().log().sum(-1) + 0.5 * n * math.log(2 * math.pi)
+    cost = torch.empty(B, horizon, dtype=dtype, device=device)
+    moment = torch.empty(B, horizon, m, m, dtype=dtype, device=device)
+    raw = _raw_buffers(B, horizon, m, n, dtype, device) if store_rollouts else None
+    x = env.draw_initial_state()
+    for t in range(horizon):
+        eps = env.draw_action_noise()
+        u = (L @ eps.unsqueeze(-1) - K @ x.unsqueeze(-1)).squeeze(-1)
+        log_prob = -0.5 * (eps * eps).sum(-1) - log_norm
+        x_next, reward = env.step_tensors(x, u, env.draw_noise())
+        discount = gamma ** t
+        cost[:, t] = discount * (tau * log_prob - reward.squeeze(-1))
+        moment[:, t] = discount * (x.unsqueeze(-1) * x.unsqueeze(-2))
+        if raw is not None:
+            for key, value in (("observation", x), ("action", u), ("action_noise", eps), ("action_log_prob", log_prob),
+                               ("reward", reward), ("next_observation", x_next)):
+                raw[key][:, t] = value
+        x = x_next
+    out = dict(discounted_cost=cost.nan_to_num(nan=math.inf),
+               discounted_state_moment=moment.nan_to_num(nan=math.inf))
+    if raw is not None:
+        out.update(raw)
+    return out
+
+
+def _raw_buffers(B: int, horizon: int, m: int, n: int, dtype, device) -> dict[str, torch.Tensor]:
+    shapes = dict(observation=(m,), action=(n,), action_noise=(n,), action_log_prob=(), reward=(1,),
+                  next_observation=(m,))
+    return {key: torch.empty(B, horizon, *shape, dtype=dtype, device=device) for key, shape in shapes.items()}
+
+
+def _check_radius(radius) -> tuple[float, float]:
+    pair = radius if isinstance(radius, (tuple, list)) else (radius, radius)
+    if len(pair) != 2 or not all(isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r)
+                                 and r > 0 for r in pair):
+        raise ValueError(f"radius must be a positive number r (r₁ = r₂ = r) or a pair (r₁, r₂), got {radius!r}")
+    return float(pair[0]), float(pair[1])
+
+
+class PerturbedRolloutCollector(BaseCollector):
+    """Batches of perturbed-policy rollouts for SB-RPG (paper Algorithm 1; DESIGN.md §3).
+
+    Args:
+        create_env_fn: an :class:`~torch_lq.env.LQEnv`, or a callable returning one (called with
+            ``create_env_kwargs``).  Its batch must be (blocks·M,) with blocks = 4 for
+            ``two_point`` (and ``common_random_numbers=4``) or 2 for ``one_point`` (and
+            ``common_random_numbers=1``): see :meth:`make_env`.
+        policy: the :class:`~torch_lq.policy.GaussianLinearPolicy` being trained (no population
+            dims).  The collector reads its current K and L at every batch, so updating the
+            policy in place is all :meth:`update_policy_weights_` needs in one process.
+        frames_per_batch: environment steps per batch, which must equal blocks·M·l.
+        max_frames_per_traj: the rollout length l (every rollout is reset and runs exactly l steps).
+        gamma: discount γ of the learner's objective.
+        tau: entropy temperature τ ≥ 0 of the learner's objective.
+        radius: r (r₁ = r₂ = r) or (r₁, r₂); default :data:`DEFAULT_RADIUS` of the estimator.
+        estimator: ``"two_point"`` (antithetic, common random numbers) or ``"one_point"``.
+        total_frames: stop before a batch that would exceed this many environment steps
+            (a hard cap, unlike TorchRL's ``Collector``, which rounds up); −1: never stop.
+        store_rollouts: also store the raw per-step observation, action, reward, log-prob.
+        seed: if given, :meth:`set_seed` is called with it.
+        policy_factory, create_env_kwargs, postproc, worker_idx, pre_collect_hook,
+        post_collect_hook: as in TorchRL's collectors (used under ``MultiSyncCollector``).
+        **worker_options: the other options TorchRL's multi-process collectors pass to their
+            inner collector; accepted and ignored, except that a replay buffer, trajectory
+            batching or trajectory splitting raises a ValueError (not supported).
+
+    Each batch is a TensorDict of batch size [blocks·M, l] with dim names ``[None, "time"]``:
+
+    - ``discounted_cost`` [B, l]: γ^t (x_tᵀQx_t + u_tᵀRu_t + τ log π(u_t|x_t)); its sum over time is
+      the rollout's f̂, its cost of Algorithm 1 including τ log π;
+    - ``discounted_state_moment`` [B, l, m, m]: γ^t x_t x_tᵀ (sum over time: S_i);
+    - ``("perturbation", "K")`` [B, l, n, m] and ``("perturbation", "L")`` [B, l, n, n]: the
+      rollout's perturbation of K and of L (zero where that parameter is not perturbed),
+      repeated over time;
+    - ``("policy", "K")``, ``("policy", "scale_tril")``: the unperturbed (K, L) the batch was drawn at;
+    - ``("collector", "traj_ids")`` [B, l] and ``("collector", "env_steps")`` [B, l]: trajectory ids
+      (unique over the collector's life) and the collector's environment-step count after this batch;
+    - with ``store_rollouts``: ``observation``, ``action``, ``action_noise``, ``action_log_prob``,
+      ``("next", "reward")``, ``("next", "observation")``.
+
+    Examples:
+        >>> from torch_lq import LQSystem
+        >>> from torch_lq.policy import GaussianLinearPolicy
+        >>> system = LQSystem.paper()
+        >>> policy = GaussianLinearPolicy(3, 1)
+        >>> env = PerturbedRolloutCollector.make_env(system, rollouts=8, seed=0)
+        >>> collector = PerturbedRolloutCollector(env, policy, frames_per_batch=4 * 8 * 12, max_frames_per_traj=12,
+        ...                                       gamma=system.gamma, tau=system.tau, seed=0)
+        >>> batch = collector.rollout()
+        >>> batch.batch_size, batch["discounted_cost"].sum(-1).shape
+        (torch.Size([32, 12]), torch.Size([32]))
+    """
+
+    def __init__(self, create_env_fn: LQEnv | Callable[..., LQEnv], policy: GaussianLinearPolicy | None = None, *,
+                 frames_per_batch: int, max_frames_per_traj: int, gamma: float, tau: float, radius=None,
+                 estimator: str = "two_point", total_frames: int = -1, store_rollouts: bool = False,
+                 seed: int | None = None, policy_factory: Callable[[], GaussianLinearPolicy] | None = None,
+                 create_env_kwargs: dict | None = None, postproc: Callable | None = None,
+                 worker_idx: int | None = None, pre_collect_hook: Callable | None = None,
+                 post_collect_hook: Callable | None = None, **worker_options) -> None:
+        self._check_worker_options(worker_options)
+        super().__init__(pre_collect_hook=pre_collect_hook, post_collect_hook=post_collect_hook)
+        self.blocks = crn_blocks(estimator)
+        self.estimator = estimator
+        self.radius = _check_radius(DEFAULT_RADIUS[estimator] if radius is None else radius)
+        self.env = self._make_env(create_env_fn, create_env_kwargs)
+        self.policy = self._get_policy(policy, policy_factory)
+        self.horizon = self._positive_int("max_frames_per_traj", max_frames_per_traj)
+        self.rollouts = self._check_layout(frames_per_batch)
+        if not 0.0 < gamma < 1.0:
+            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
+        if not (isinstance(tau, (int, float)) and tau >= 0):
+            raise ValueError(f"tau must be a number ≥ 0, got {tau!r}")
+        self.gamma, self.tau = float(gamma), float(tau)
+        if total_frames is None or total_frames < 0:
+            total_frames = -1
+        self.total_frames = int(total_frames)
+        self.frames_per_batch = self.requested_frames_per_batch = int(frames_per_batch)
+        self.store_rollouts, self.postproc, self.worker_idx = bool(store_rollouts), postproc, worker_idx
+        self.init_random_frames = 0
+        self.trust_policy, self.compiled_policy, self.cudagraphed_policy = True, False, False
+        self._use_buffers = False          # a fresh TensorDict per batch (MultiSyncCollector reads this)
+        self._frames, self._iter = 0, 0
+        self._generator = torch.Generator(device=self.env.device)
+        self._generator.manual_seed(0)
+        if seed is not None:
+            self.set_seed(seed)
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def make_env(system, *, rollouts: int, estimator: str = "two_point", seed: int | None = 0, **env_kwargs) -> LQEnv:
+        """The :class:`~torch_lq.env.LQEnv` this collector needs for M = ``rollouts`` perturbations."""
+        blocks = crn_blocks(estimator)
+        crn = 4 if estimator == "two_point" else 1
+        return LQEnv(system, batch_size=(blocks * int(rollouts),), seed=seed, common_random_numbers=crn, **env_kwargs)
+
+    @staticmethod
+    def _check_worker_options(options: dict) -> None:
+        unknown = sorted(set(options) - _WORKER_OPTIONS)
+        if unknown:
+            raise TypeError(f"PerturbedRolloutCollector got unexpected keyword argument(s) {unknown}")
+        if options.get("replay_buffer") is not None:
+            raise ValueError("PerturbedRolloutCollector does not write to a replay buffer; pass replay_buffer=None")
+        for key in ("trajs_per_batch", "split_trajs"):
+            if options.get(key):
+                raise ValueError(f"PerturbedRolloutCollector yields whole rollouts; {key} is not supported")
+
+    @staticmethod
+    def _positive_int(name: str, value) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        return value
+
+    @staticmethod
+    def _make_env(create_env_fn, create_env_kwargs) -> LQEnv:
+        env = create_env_fn if isinstance(create_env_fn, EnvBase) else create_env_fn(**(create_env_kwargs or {}))
+        if not isinstance(env, LQEnv):
+            raise TypeError(f"create_env_fn must be an LQEnv or return one, got {type(env).__name__}")
+        return env
+
+    def _get_policy(self, policy, policy_factory) -> GaussianLinearPolicy:
+        if policy is None and policy_factory is not None:
+            policy = policy_factory()
+        if not isinstance(policy, GaussianLinearPolicy):
+            raise TypeError(f"policy must be a GaussianLinearPolicy, got {type(policy).__name__}")
+        n, m = self.env.action_dim, self.env.state_dim
+        if tuple(policy.K.shape) != (n, m):
+            raise ValueError(f"policy.K must have shape [n, m] = [{n}, {m}] (no population dims), "
+                             f"got {tuple(policy.K.shape)}")
+        if policy.K.dtype != self.env.dtype:
+            raise TypeError(f"policy dtype {policy.K.dtype} differs from the environment's {self.env.dtype}")
+        return policy
+
+    def _check_layout(self, frames_per_batch) -> int:
+        """M from the env's batch, checking it against the estimator's layout and ``frames_per_batch``."""
+        bs, crn = tuple(self.env.batch_size), self.env.common_random_numbers
+        need_crn = 4 if self.estimator == "two_point" else 1
+        if len(bs) != 1 or bs[0] % self.blocks or crn != need_crn:
+            raise ValueError(f"the {self.estimator} estimator needs an LQEnv with batch_size=({self.blocks}·M,) and "
+                             f"common_random_numbers={need_crn}, got batch_size={bs}, common_random_numbers={crn}; "
+                             f"use PerturbedRolloutCollector.make_env(system, rollouts=M, estimator=...)")
+        expected = bs[0] * self.horizon
+        if frames_per_batch != expected:
+            raise ValueError(f"frames_per_batch must equal batch_size · max_frames_per_traj = {bs[0]}·{self.horizon} = "
+                             f"{expected} environment steps, got {frames_per_batch!r}")
+        return bs[0] // self.blocks
+
+    # ------------------------------------------------------------------ one batch
+    def draw_perturbations(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(ΔK [B, n, m], ΔL [B, n, n]) of one batch in the estimator's block layout."""
+        M, n, m = self.rollouts, self.env.action_dim, self.env.state_dim
+        opts = dict(generator=self._generator, dtype=self.env.dtype, device=self.env.device)
+        U = sphere_perturbations(M, (n, m), self.radius[0], **opts)
+        V = sphere_perturbations(M, (n, n), self.radius[1], lower_triangular=True, **opts)
+        zU, zV = torch.zeros_like(U), torch.zeros_like(V)
+        if self.estimator == "two_point":
+            return torch.cat([U, -U, zU, zU]), torch.cat([zV, zV, V, -V])
+        return torch.cat([U, zU]), torch.cat([zV, V])
+
+    @torch.no_grad()
+    def rollout(self) -> TensorDictBase:
+        """Collect one batch at the policy's current parameters (see the class docstring)."""
+        K = self.policy.K.detach().to(self.env.device)
+        L = self.policy.scale_tril.detach().to(self.env.device)
+        dK, dL = self.draw_perturbations()
+        stats = rollout_statistics(self.env, K + dK, L + dL, horizon=self.horizon, gamma=self.gamma, tau=self.tau,
+                                   store_rollouts=self.store_rollouts)
+        B, l = dK.shape[0], self.horizon
+        self._frames += B * l
+        over_time = lambda v: v.unsqueeze(1).expand(B, l, *v.shape[1:])     # noqa: E731
+        traj_ids = torch.arange(self._iter * B, (self._iter + 1) * B, device=self.env.device)
+        self._iter += 1
+        batch = TensorDict(
+            discounted_cost=stats["discounted_cost"], discounted_state_moment=stats["discounted_state_moment"],
+            perturbation=TensorDict(K=over_time(dK), L=over_time(dL), batch_size=[B, l]),
+            policy=TensorDict(K=over_time(K.expand(B, *K.shape)), scale_tril=over_time(L.expand(B, *L.shape)),
+                              batch_size=[B, l]),
+            collector=TensorDict(traj_ids=over_time(traj_ids),
+                                 env_steps=torch.full((B, l), self._frames, device=self.env.device),
+                                 batch_size=[B, l]),
+            batch_size=[B, l], device=self.env.device)
+        if self.store_rollouts:
+            for key in ("observation", "action", "action_noise", "action_log_prob"):
+                batch.set(key, stats[key])
+            batch.set(("next", "reward"), stats["reward"])
+            batch.set(("next", "observation"), stats["next_observation"])
+        batch.refine_names(None, "time")
+        return self.postproc(batch) if self.postproc is not None else batch
+
+    def iterator(self) -> Iterator[TensorDictBase]:
+        while self.total_frames < 0 or self._frames + self.frames_per_batch <= self.total_frames:
+            if self._pre_collect_hook is not None:
+                self._pre_collect_hook()
+            batch = self.rollout()
+            if self._post_collect_hook is not None:
+                self._post_collect_hook(batch)
+            yield batch
+
+    def __len__(self) -> int:
+        """Number of batches the iterator yields: ⌊total_frames / frames_per_batch⌋ (the cap is hard)."""
+        if self.total_frames < 0:
+            raise RuntimeError("Non-terminating collectors do not have a length")
+        return self.total_frames // self.frames_per_batch
+
+    @property
+    def frames(self) -> int:
+        """Environment steps collected so far."""
+        return self._frames
+
+    # ------------------------------------------------------------------ TorchRL plumbing
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        """Seed the environment and the perturbation generator from ``seed`` (two derived seeds).
+
+        Returns the seed for the next collector (a third derived seed, or ``seed`` itself if
+        ``static_seed``), so that TorchRL's multi-process collectors give their workers different
+        streams.
+        """
+        derived = torch.randint(0, 2 ** 32, (3,), generator=torch.Generator().manual_seed(int(seed))).tolist()
+        self.env.set_seed(derived[0], static_seed=True)
+        self._generator.manual_seed(derived[1])
+        return int(seed) if static_seed else derived[2]
+
+    def state_dict(self) -> OrderedDict:
+        """Generator states of the environment and of the perturbations, and the frame/batch counters."""
+        return OrderedDict(env_rng=self.env.rng.get_state(), perturbation_rng=self._generator.get_state(),
+                           frames=self._frames, iter=self._iter)
+
+    def load_state_dict(self, state_dict: OrderedDict) -> None:
+        self.env.rng.set_state(torch.as_tensor(state_dict["env_rng"], dtype=torch.uint8))
+        self._generator.set_state(torch.as_tensor(state_dict["perturbation_rng"], dtype=torch.uint8))
+        self._frames, self._iter = int(state_dict["frames"]), int(state_dict["iter"])
+
+    def _maybe_fallback_update(self, policy_or_weights=None, *, model_id=None) -> None:
+        """``update_policy_weights_()`` without a weight-sync scheme: the collector acts with the
+        trainer's policy object, so there is nothing to do; given weights (a module, a state dict
+        or a TensorDict) are copied into the collector's policy."""
+        if policy_or_weights is None:
+            return
+        if isinstance(policy_or_weights, nn.Module):
+            policy_or_weights = policy_or_weights.state_dict()
+        elif isinstance(policy_or_weights, TensorDictBase):
+            policy_or_weights = policy_or_weights.to_dict()
+        self.policy.load_state_dict(dict(policy_or_weights))
+
+    def reset(self, index=None, **kwargs) -> None:
+        """Nothing to do: every rollout starts from a fresh x₀, so no trajectory is ever in flight."""
+
+    def shutdown(self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True) -> None:
+        if close_env and not self.env.is_closed:
+            self.env.close(raise_if_closed=False)
+
+    def __repr__(self) -> str:
+        return (f"PerturbedRolloutCollector(estimator={self.estimator!r}, rollouts={self.rollouts}, "
+                f"horizon={self.horizon}, radius={self.radius}, frames_per_batch={self.frames_per_batch}, "
+                f"total_frames={self.total_frames})")
