@@ -71,6 +71,8 @@ class TestSpecs:
         ro = _rollout(env, GaussianLinearPolicy(3, 1), 10)
         assert ro["next", "truncated"][:, 3].all() and not ro["next", "truncated"][:, :3].any()
         assert torch.equal(ro["step_count"][:, 4], torch.zeros(3, 1, dtype=ro["step_count"].dtype))
+        assert ro["next", "done"][:, 3].all() and not ro["next", "terminated"].any()
+        assert not (ro["next", "observation"][:, 3] == ro["observation"][:, 4]).any()      # a fresh x0 at t = 4
 
 
 class TestDynamics:

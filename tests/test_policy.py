@@ -141,6 +141,18 @@ class TestForward:
             td = policy(_td(torch.zeros(20000, 1, dtype=F64))).detach()
         assert abs(float(td["action"].mean())) < 0.05 and abs(float(td["action"].var()) - 1) < 0.05
 
+    def test_no_grad_reuse_of_the_factor_sees_every_update(self):
+        policy = GaussianLinearPolicy(2, 1)
+        td = _td(torch.zeros(3, 1, dtype=F64), action_noise=torch.ones(3, 2, dtype=F64))
+        with torch.no_grad():
+            assert torch.equal(policy(td)["action"], torch.ones(3, 2, dtype=F64))
+            policy.L_raw.data[1, 0] = 2.0                                  # invisible to the version counter
+            assert torch.equal(policy(td)["action"][:, 1], torch.full((3,), 3.0, dtype=F64))
+            policy.set_parameters(Sigma=4 * torch.eye(2))
+            torch.testing.assert_close(policy(td)["action"], torch.full((3, 2), 2.0, dtype=F64))
+            torch.testing.assert_close(policy(td)["action_log_prob"],
+                                       torch.full((3,), -1.0 - 2 * math.log(2) - math.log(2 * math.pi), dtype=F64))
+
     def test_gradients_flow_to_both_parameters(self):
         policy = GaussianLinearPolicy(K=torch.randn(2, 2), Sigma=_spd(2))
         td = policy(_td(torch.randn(16, 2, dtype=F64)))

@@ -116,7 +116,11 @@ class LQEnv(EnvBase):
         self._check_crn(common_random_numbers, self.batch_size, "batch_size")
         self.system = system.to(device=self.device, dtype=dtype or system.dtype)
         self.noise, self.common_random_numbers = noise, common_random_numbers
+        self._threshold = torch.finfo(self.system.dtype).max ** 0.25
         self._register_matrices(self.system)
+        bs = self.batch_size
+        self._shapes = {"observation": torch.Size((*bs, self.state_dim)), "action": torch.Size((*bs, self.action_dim)),
+                        "flag": torch.Size((*bs, 1))}
         self._make_spec()
         self.set_seed(seed)
 
@@ -130,16 +134,21 @@ class LQEnv(EnvBase):
                              f"got {name}={tuple(batch_size)}")
 
     def _register_matrices(self, s: LQSystem) -> None:
-        """Buffers of the packed dynamics x' = [x, u, w^x⊗x, w^u⊗u, e] @ G and cost blockdiag(Q, R)."""
+        """Buffers of the packed dynamics (see :meth:`step_tensors`) and of the reward −blockdiag(Q, R)."""
         m, n = s.state_dim, s.action_dim
-        self.state_dim, self.action_dim = m, n
-        self.state_noise_dim, self.input_noise_dim = s.C.shape[0], s.D.shape[0]
+        p, q = s.C.shape[0], s.D.shape[0]
+        self.state_dim, self.action_dim, self.state_noise_dim, self.input_noise_dim = m, n, p, q
         self.additive_noise_dim = m if s.W is not None else 0
-        blocks = [s.A.mT, s.B.mT, s.C.mT.reshape(-1, m), s.D.mT.reshape(-1, m)]
+        # rows: [A B F_W] (the noise-free part plus W^½ e), then [C_i 0 0], then [0 D_j 0]
+        G = torch.zeros(1 + p + q, m, m + n + self.additive_noise_dim, dtype=s.dtype, device=s.device)
+        G[0, :, :m], G[0, :, m:m + n] = s.A, s.B
         if s.W is not None:
-            blocks.append(_psd_factor(s.W).mT)
-        self.register_buffer("dynamics_matrix", torch.cat(blocks, dim=0))
-        self.register_buffer("cost_matrix", torch.block_diag(s.Q, s.R))
+            G[0, :, m + n:] = _psd_factor(s.W)
+        G[1:1 + p, :, :m] = s.C
+        G[1 + p:, :, m:m + n] = s.D
+        self.register_buffer("dynamics_matrix", G.reshape(-1, G.shape[-1]).mT.contiguous())
+        self.register_buffer("reward_matrix", -torch.block_diag(s.Q, s.R))
+        self.register_buffer("ones_column", torch.ones(m + n, 1, dtype=s.dtype, device=s.device))
         self.register_buffer("initial_factor", _psd_factor(s.X0))
 
     def _make_spec(self) -> None:
@@ -164,7 +173,7 @@ class LQEnv(EnvBase):
     @property
     def divergence_threshold(self) -> float:
         """|x_i| above which a trajectory is flagged as diverged: finfo(dtype).max ** 0.25."""
-        return torch.finfo(self.dtype).max ** 0.25
+        return self._threshold
 
     # ------------------------------------------------------------------ randomness
     def _set_seed(self, seed: int | None) -> None:
@@ -221,27 +230,29 @@ class LQEnv(EnvBase):
         ``x`` [..., m] and ``u`` [..., n] broadcast against each other; ``noise`` has the layout
         of :meth:`draw_noise` (drawn from the environment's generator when None).  No
         validation and no divergence guard: this is the pure function ``_step`` wraps.
+
+        One matrix product gives Y_0 = Ax + Bu + W^½e, Y_i = C_i x and Y_{p+j} = D_j u, and
+        x_{t+1} = Y_0 + Σ_{k≥1} w_k Y_k with w = (w^x, w^u).
         """
         if noise is None:
             noise = self.draw_noise(torch.broadcast_shapes(x.shape[:-1], u.shape[:-1]))
-        p, q = self.state_noise_dim, self.input_noise_dim
         if x.shape[:-1] != u.shape[:-1]:
             batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
             x, u = x.expand(*batch, x.shape[-1]), u.expand(*batch, u.shape[-1])
-        features = [x, u]
-        if p:
-            features.append((noise[..., :p, None] * x[..., None, :]).flatten(-2))
-        if q:
-            features.append((noise[..., p:p + q, None] * u[..., None, :]).flatten(-2))
-        if self.additive_noise_dim:
-            features.append(noise[..., p + q:])
-        features = torch.cat(features, dim=-1)
-        xu = features[..., :self.state_dim + self.action_dim]
-        reward = -((xu @ self.cost_matrix) * xu).sum(-1, keepdim=True)
-        return features @ self.dynamics_matrix, reward
+        m, pq = self.state_dim, self.state_noise_dim + self.input_noise_dim
+        inputs = torch.cat([x, u, noise[..., pq:]] if self.additive_noise_dim else [x, u], dim=-1)
+        Y = (inputs @ self.dynamics_matrix).view(*inputs.shape[:-1], 1 + pq, m)
+        x_next = Y[..., 0, :] + (noise[..., None, :pq] @ Y[..., 1:, :]).squeeze(-2) if pq else Y[..., 0, :]
+        xu = inputs[..., :m + self.action_dim]
+        # the row sums as products with a ones vector: much faster on CPU than .sum over a short last dim
+        reward = ((xu @ self.reward_matrix) * xu) @ self.ones_column
+        return x_next, reward
 
     def _check_input(self, key: str, value: torch.Tensor | None, width: int, name: str) -> None:
-        expected = (*self.batch_size, width)
+        expected = self._shapes[key]
+        if value.__class__ is torch.Tensor and value.shape == expected and value.dtype == self.dtype:
+            return                                                  # the fast path of every step
+        expected = tuple(expected)
         if value is None:
             raise KeyError(f"the key {key!r} was not found in the input tensordict; LQEnv expects {name} "
                            f"of shape {expected}")
@@ -258,17 +269,25 @@ class LQEnv(EnvBase):
         self._check_input("action", u, self.action_dim, "the input u")
         diverged = tensordict.get("diverged", None)
         x_next, reward = self.step_tensors(x, u, self.draw_noise())
-        bad = ~(x_next.abs().amax(-1, keepdim=True) <= self.divergence_threshold)   # NaN counts as bad
+        bad = (x_next.abs() <= self._threshold).all(-1, keepdim=True).logical_not_()   # NaN counts as bad
         if diverged is not None:
-            bad = bad | diverged
+            bad.logical_or_(diverged)
         if bad.any():
             self._check_finite_where(bad if diverged is None else bad & ~diverged, x=x, u=u)
             x_next = torch.where(bad, x, x_next)
             reward = reward.masked_fill(bad, -math.inf)
-        done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
-        return TensorDict(observation=x_next, action_noise=self.draw_action_noise(), diverged=bad,
-                          reward=reward, done=done, terminated=done.clone(),
-                          batch_size=self.batch_size, device=self.device)
+        return self._output(observation=x_next, action_noise=self.draw_action_noise(), diverged=bad, reward=reward)
+
+    def _output(self, **entries: torch.Tensor) -> TensorDict:
+        """The step/reset output with done = terminated = False (one shared tensor, as TorchRL's _complete_done does).
+
+        Every entry is built here with the batch shape, dtype and device of the specs, so the
+        validation of the public TensorDict constructor (≈10 µs per step) is skipped, as
+        TorchRL's own GymLikeEnv does.
+        """
+        done = torch.zeros(self._shapes["flag"], dtype=torch.bool, device=self.device)
+        return TensorDict._new_unsafe(dict(entries, done=done, terminated=done), batch_size=self.batch_size,
+                                      device=self.device)
 
     @staticmethod
     def _check_finite_where(rows: torch.Tensor, *, x: torch.Tensor, u: torch.Tensor) -> None:
@@ -288,9 +307,8 @@ class LQEnv(EnvBase):
             if not torch.isfinite(given).all():
                 raise ValueError("'observation' has NaN or infinite entries; the initial state must be finite")
             x0 = given.clone()
-        done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
-        return TensorDict(observation=x0, action_noise=self.draw_action_noise(), diverged=done.clone(),
-                          done=done, terminated=done.clone(), batch_size=self.batch_size, device=self.device)
+        diverged = torch.zeros(self._shapes["flag"], dtype=torch.bool, device=self.device)
+        return self._output(observation=x0, action_noise=self.draw_action_noise(), diverged=diverged)
 
     def __repr__(self) -> str:
         return (f"LQEnv(state_dim={self.state_dim}, action_dim={self.action_dim}, batch_size={tuple(self.batch_size)}, "

@@ -111,6 +111,7 @@ class GaussianLinearPolicy(TensorDictModuleBase):
         self.K = nn.Parameter(K_init)
         self.L_raw = nn.Parameter(self.cholesky_to_raw(L_init))
         self.in_key, self.noise_key, self.generator = in_key, noise_key, generator
+        self._factor_cache: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self.log_prob_key = "sample_log_prob" if composite_lp_aggregate(nowarn=True) else "action_log_prob"
         self.in_keys = [in_key]
         self.out_keys = ["loc", "action", self.log_prob_key]
@@ -125,9 +126,9 @@ class GaussianLinearPolicy(TensorDictModuleBase):
             K = _as_real_tensor("K", K, dtype, device)
             if K.ndim < 2:
                 raise ValueError(f"K must have shape [*pop, n, m], got {tuple(K.shape)}")
-            for name, dim, got in (("n", n, K.shape[-2]), ("m", m, K.shape[-1])):
-                if dim is not None and dim != got:
-                    raise ValueError(f"K must have shape [*pop, n, m] = [*pop, {n}, {m}], got {tuple(K.shape)}")
+            if (n is not None and n != K.shape[-2]) or (m is not None and m != K.shape[-1]):
+                raise ValueError(f"K must have shape [*pop, n, m] = [*pop, {n or 'n'}, {m or 'm'}], "
+                                 f"got {tuple(K.shape)}")
             n, m = K.shape[-2], K.shape[-1]
         if Sigma is not None:
             Sigma = _as_real_tensor("Sigma", Sigma, dtype, device)
@@ -206,6 +207,27 @@ class GaussianLinearPolicy(TensorDictModuleBase):
         param.copy_(value)
 
     # ------------------------------------------------------------------ acting
+    def _factor(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(L, Σ_i log L_ii + (n/2) log 2π), the per-call constants of :meth:`forward`.
+
+        With autograd off (rollouts, collectors) they are kept and reused while the
+        parameter ``L_raw`` holds the same values: the check is ``torch.equal`` on the values,
+        so in-place updates, ``.data`` edits and ``set_parameters`` are all seen.  Tensors
+        swapped in for the parameter (``to_module``, ``functional_call``, vmap) and traced code
+        always recompute.
+        """
+        L_raw = self.L_raw
+        cacheable = (not torch.is_grad_enabled() and isinstance(L_raw, nn.Parameter)
+                     and not torch.compiler.is_compiling())
+        cache = self._factor_cache
+        if (cacheable and cache is not None and cache[0].shape == L_raw.shape and cache[0].device == L_raw.device
+                and cache[0].dtype == L_raw.dtype and torch.equal(cache[0], L_raw)):
+            return cache[1], cache[2]
+        L = self.raw_to_cholesky(L_raw)
+        log_norm = L_raw.diagonal(dim1=-2, dim2=-1).sum(-1) + 0.5 * self.action_dim * _LOG_2PI
+        self._factor_cache = (L_raw.detach().clone(), L, log_norm) if cacheable else None
+        return L, log_norm
+
     def _observation(self, td: TensorDictBase) -> torch.Tensor:
         x = td.get(self.in_key, None)
         if x is None:
@@ -219,8 +241,8 @@ class GaussianLinearPolicy(TensorDictModuleBase):
     def _mean(self, x: torch.Tensor) -> torch.Tensor:
         """−Kx; one GEMM when K has no population dims, a broadcast batched matmul otherwise."""
         if self.K.ndim == 2:
-            return -(x @ self.K.mT)
-        return -(x.unsqueeze(-2) @ self.K.mT).squeeze(-2)
+            return x @ (-self.K).mT
+        return (x.unsqueeze(-2) @ (-self.K).mT).squeeze(-2)
 
     def _noise(self, td: TensorDictBase, loc: torch.Tensor) -> torch.Tensor:
         eps = td.get(self.noise_key, None) if self.noise_key is not None else None
@@ -234,17 +256,16 @@ class GaussianLinearPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write ``loc``, ``action`` and the log-density of the action (see the class docstring)."""
         loc = self._mean(self._observation(tensordict))
-        log_det_L = self.L_raw.diagonal(dim1=-2, dim2=-1).sum(-1)       # Σ_i log L_ii
-        const = 0.5 * self.action_dim * _LOG_2PI
+        n = self.action_dim
+        L, log_norm = self._factor()
         if interaction_type() in _SAMPLING:
             eps = self._noise(tensordict, loc)
-            L = self.scale_tril
-            noise = eps @ L.mT if L.ndim == 2 else (L @ eps.unsqueeze(-1)).squeeze(-1)
-            action = loc + noise
-            log_prob = -0.5 * (eps * eps).sum(-1) - log_det_L - const
+            action = loc + (eps @ L.mT if L.ndim == 2 else (L @ eps.unsqueeze(-1)).squeeze(-1))
+            # −½|ε|² as a matrix-vector product: much faster on CPU than a sum over a short last dim
+            log_prob = (eps * eps) @ eps.new_full((n,), -0.5) - log_norm
         else:
             action = loc
-            log_prob = (-log_det_L - const).expand(loc.shape[:-1])
+            log_prob = (-log_norm).expand(loc.shape[:-1])
         tensordict.set("loc", loc)
         tensordict.set("action", action)
         tensordict.set(self.log_prob_key, log_prob)
