@@ -11,7 +11,7 @@ taking turns so that a shared machine's load falls on all alike), µs per step, 
 (env.rollout / step_tensors isolates TorchRL's cost: both run the same arithmetic).
 Targets: env.rollout ≥ 0.8 × plain at batch 65536 and at most 150 µs/step of overhead at batch 1.
 
-Usage: ``python benchmarks/bench_env.py [--threads 1] [--steps 25] [--repeats 7]``
+Usage: ``python benchmarks/bench_env.py [--threads 1] [--steps 25] [--repeats 15]``
 """
 from __future__ import annotations
 
@@ -91,8 +91,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
     parser.add_argument("--steps", type=int, default=25, help="rollout length T (default 25)")
-    parser.add_argument("--repeats", type=int, default=7,
-                        help="timed repetitions, best kept (default 7; five times as many for batch ≤ 1024)")
+    parser.add_argument("--repeats", type=int, default=15,
+                        help="timed repetitions, best kept (default 15; five times as many for batch ≤ 1024)")
     parser.add_argument("--batches", type=int, nargs="+", default=list(BATCHES))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -103,7 +103,8 @@ def main() -> None:
     policy = GaussianLinearPolicy(K=K, Sigma=Sigma)
     T = args.steps
 
-    print(f"paper system (m=1, n=3, p=1, q=3), float64, T={T} steps, best of {args.repeats}, "
+    print(f"paper system (m=1, n=3, p=1, q=3), float64, T={T} steps, best of {args.repeats} "
+          f"({5 * args.repeats} for batch ≤ 1024), "
           f"torch.set_num_threads({args.threads}), torch {torch.__version__}\n")
     print("| batch | plain loop (steps·b/s) | step_tensors loop | env.rollout | step_tensors / plain "
           "| env.rollout / plain | env.rollout / step_tensors | plain µs/step | env.rollout µs/step "
