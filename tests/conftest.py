@@ -17,6 +17,12 @@ def random_system() -> LQSystem:
     return LQSystem.random(3, 2, generator=torch.Generator().manual_seed(1234))
 
 
+def pytest_configure(config):
+    """One intra-op thread for the whole suite: the matrices are small, and on a shared 2-core
+    machine a busy second core makes torch's threaded batched matmuls 10-200x slower."""
+    torch.set_num_threads(1)
+
+
 def pytest_collection_modifyitems(config, items):
     """Skip tests marked ``gpu`` where CUDA is not available."""
     if torch.cuda.is_available():

@@ -103,3 +103,25 @@ class TestTrain:
 
     def test_unknown_algorithm(self):
         assert_usage_error(run_cli("train", "paper", "--algo", "ppo"), "--algo")
+
+
+class TestSimulate:
+    def test_monte_carlo_matches_truncated_cost(self, policy_file):
+        K, Sigma = [[0.1], [0.2], [0.3]], (0.5 * torch.eye(3)).tolist()
+        out = run_json("simulate", "paper", "--policy", policy_file(K, Sigma), "--rollouts", "4096", "--steps", "20",
+                       "--seed", "3")
+        assert set(out) == {"mean_cost", "stderr", "rollouts", "steps"}
+        assert (out["rollouts"], out["steps"]) == (4096, 20)
+        exact_l = float(exact.truncated_cost(LQSystem.paper(), torch.tensor(K, dtype=torch.float64),
+                                             torch.tensor(Sigma, dtype=torch.float64), 20))
+        assert 0 < out["stderr"] < 0.05 * abs(exact_l)
+        assert abs(out["mean_cost"] - exact_l) < 5 * out["stderr"]
+
+    def test_same_seed_same_answer(self, policy_file):
+        path = policy_file([[0.1], [0.2], [0.3]], (0.5 * torch.eye(3)).tolist())
+        args = ("simulate", "paper", "--policy", path, "--rollouts", "64", "--steps", "5", "--seed", "7")
+        assert run_json(*args) == run_json(*args)
+
+    def test_zero_rollouts_rejected(self, policy_file):
+        path = policy_file([[0.1], [0.2], [0.3]], torch.eye(3).tolist())
+        assert_usage_error(run_cli("simulate", "paper", "--policy", path, "--rollouts", "0"), "--rollouts")

@@ -48,16 +48,6 @@ PROPERTY = settings(derandomize=True, database=None, max_examples=12, deadline=N
 
 # ---------------------------------------------------------------------------------------------
 # fixtures and independent references
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small matrices gain nothing from intra-op threads, and on a shared 2-core machine a busy
-    second core makes torch's threaded batched matmuls ~100× slower: run this module on one."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture
 def paper() -> LQSystem:
     return LQSystem.paper()

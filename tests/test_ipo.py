@@ -13,15 +13,6 @@ from torch_lq.train_rpg import train_ipo
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny linear algebra: intra-op threads only add contention on a shared machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _reference_ipo(system: LQSystem, K: np.ndarray):
     """One policy-iteration step in numpy: P_K by a Kronecker solve, then K⁺ = γM⁻¹BᵀPA, Σ⁺ = (τ/2)M⁻¹."""
     A, B, g = system.A.numpy(), system.B.numpy(), system.gamma

@@ -14,15 +14,6 @@ from torch_lq.system import LQSystem
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny linear algebra: intra-op threads only add contention on a shared machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _spd(n: int, *pop: int, seed: int = 0) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     M = torch.randn(*pop, n, n, generator=g, dtype=F64)

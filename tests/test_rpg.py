@@ -18,15 +18,6 @@ from torch_lq.train_rpg import train_rpg
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny linear algebra: intra-op threads only add contention on a shared machine (10-20x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 # ------------------------------------------------------------------ an independent float64 reference
 def _np(system: LQSystem) -> dict:
     d = {k: getattr(system, k).detach().cpu().numpy() for k in ("A", "B", "C", "D", "Q", "R", "X0")}

@@ -12,16 +12,6 @@ from torch_lq import exact
 from torch_lq.system import LQSystem
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small matrices gain nothing from intra-op threads, and on a shared 2-core machine a busy
-    second core makes torch's threaded batched matmuls ~100× slower: run this module on one."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _valid(**changes):
     """Keyword arguments of a valid 2-state, 1-input system with every optional part present."""
     params = dict(A=[[0.9, 0.1], [0.0, 0.8]], B=[[0.0], [1.0]], Q=[[1.0, 0.2], [0.2, 0.5]], R=[[2.0]],
