@@ -78,6 +78,7 @@ from torch_lq.env import LQEnv
 from torch_lq.evaluation import EVALUATION_COLUMNS, ExactEvaluator
 from torch_lq.policy import GaussianLinearPolicy
 from torch_lq.system import LQSystem
+from torch_lq.train_sbrpg import train_sbrpg
 
 
 @dataclass
@@ -90,7 +91,7 @@ class Args:
     """CSVLogger directory (one sub-directory per run: system__method__seed__time)"""
     seeds: int = 5
     """number of seeds per method (seeds 0, 1, ...)"""
-    total_frames: int = 256_000
+    total_frames: int = 1_024_000
     """environment steps per PPO / REINFORCE run"""
     num_envs: int = 256
     """trajectories per batch (the LQEnv batch size)"""
@@ -106,17 +107,17 @@ class Args:
     """Adam learning rate of PPO's actor, annealed linearly to 0"""
     ppo_epochs: int = 4
     """PPO epochs per batch"""
-    ppo_mini_batch: int = 512
-    """PPO mini-batch size"""
+    ppo_mini_batch: int = 2048
+    """PPO mini-batch size (default: the whole batch of num_envs × traj_len)"""
     clip_epsilon: float = 0.2
     """PPO clipping ε"""
     reinforce_lr: float = 0.05
     """Adam learning rate of REINFORCE's actor, annealed linearly to 0 (one step per batch)"""
-    sbrpg_budget: int = 1_000_000
-    """environment steps per SB-RPG run"""
+    sbrpg_budget: int = 1_024_000
+    """environment steps per SB-RPG run (train_sbrpg's defaults, same start K = 0, Σ = sigma0·I)"""
     skip_sbrpg: bool = False
     """do not run SB-RPG"""
-    eval_every: int = 5
+    eval_every: int = 10
     """evaluate every this many iterations (and at the last one)"""
     eval_rollouts: int = 1000
     """Monte Carlo trajectories of each evaluation"""
@@ -276,10 +277,10 @@ def run_agent(method: str, system: LQSystem, args: Args, seed: int, optimum: exa
 
 
 def run_sbrpg(system: LQSystem, args: Args, seed: int, optimum: exact.RiccatiSolution) -> list[dict]:
-    """SB-RPG's history in the evaluation-row format (exact columns only)."""
-    from torch_lq.train_sbrpg import train_sbrpg
-
-    result = train_sbrpg(system, budget=args.sbrpg_budget, seed=seed)
+    """SB-RPG's history (its averaged iterate, the policy it returns) in the evaluation-row format (exact columns only)."""
+    logger = CSVLogger(exp_name=f"paper__SB-RPG__{seed}__{int(time.time())}", log_dir=args.log_dir)
+    Sigma0 = args.sigma0 * torch.eye(system.action_dim, dtype=system.dtype)
+    result = train_sbrpg(system, budget=args.sbrpg_budget, seed=seed, Sigma0=Sigma0, logger=logger, optimum=optimum)
     return [dict(iteration=row["iteration"], env_steps=row["env_steps"], cost=row["cost"],
                  gap=row["cost"] - optimum.cost, rel_gap=(row["cost"] - optimum.cost) / abs(optimum.cost),
                  K_error=math.sqrt(row["K_error"]), Sigma_error=math.sqrt(row["Sigma_error"]))
@@ -331,10 +332,10 @@ def plot(path: Path, runs: dict[str, list[list[dict]]], optimum: exact.RiccatiSo
     ax.set_title(f"LQEnv(LQSystem.paper()), f* = {optimum.cost:.6f}: median and inter-quartile band", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    fig.text(0.01, 0.005, f"PPO/REINFORCE: {args.num_envs}×{args.traj_len} steps per batch, GAE λ={args.gae_lambda}, "
-             f"entropy coef τ={LQSystem.paper().tau}, quadratic critic; start K=0, Σ={args.sigma0}·I",
-             fontsize=7, alpha=0.8)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.text(0.01, 0.005, f"PPO/REINFORCE (last iterate): {args.num_envs}×{args.traj_len} steps per batch, GAE "
+             f"λ={args.gae_lambda}, entropy coef τ={LQSystem.paper().tau}, quadratic critic, annealed lr.\n"
+             f"SB-RPG: train_sbrpg defaults (averaged iterate). Start K=0, Σ={args.sigma0}·I.", fontsize=7, alpha=0.8)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -365,6 +366,8 @@ def main(argv=None) -> dict[str, list[list[dict]]]:
         finals = [rows[-1] for rows in seeds]
         print(f"{method:>10}: final gap median {np.median([r['gap'] for r in finals]):.3e} "
               f"(seeds: {', '.join(format(r['gap'], '.2e') for r in finals)}), "
+              f"‖K − K*‖ median {np.median([r['K_error'] for r in finals]):.2e}, "
+              f"‖Σ − Σ*‖ median {np.median([r['Sigma_error'] for r in finals]):.2e}, "
               f"{finals[0]['env_steps']:,} env steps per run, {wall[method]:.1f} s")
     print(f"wrote {out / 'gap.png'} and {out / 'gap.csv'} in {time.perf_counter() - start:.0f} s")
     return runs

@@ -45,14 +45,16 @@ def agents():
 @pytest.mark.parametrize("method", ["PPO", "REINFORCE"])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_few_iterations_decrease_the_exact_cost(agents, paper_system, method, seed):
-    """8 batches of 256×8 steps through Collector, GAE and the stock loss: the exact gap at least halves."""
-    args = agents.Args(total_frames=8 * 2048, eval_every=4, eval_rollouts=32)
+    """24 batches of 256×8 steps through Collector, GAE and the stock loss: the exact gap at least halves.
+
+    (Over seeds 0–5 it falls from 2.09 to 0.53–0.56 for PPO and 0.34–0.36 for REINFORCE.)"""
+    args = agents.Args(total_frames=24 * 2048, eval_every=8, eval_rollouts=32)
     evaluator = ExactEvaluator(paper_system, every=args.eval_every, rollouts=args.eval_rollouts, seed=seed)
     rows = agents.train(method, paper_system, args, seed, evaluator, progress=False)
     first, last = rows[0], rows[-1]
     assert first["cost"] == pytest.approx(float(exact.cost(paper_system, torch.zeros(3, 1, dtype=torch.float64),
                                                            0.5 * torch.eye(3, dtype=torch.float64))), rel=1e-12)
-    assert [r["iteration"] for r in rows] == [0, 4, 8] and last["env_steps"] == 8 * 2048
+    assert [r["iteration"] for r in rows] == [0, 8, 16, 24] and last["env_steps"] == 24 * 2048
     assert math.isfinite(last["cost"]) and last["admissible"]
     assert last["gap"] < 0.5 * first["gap"]
 
@@ -123,7 +125,7 @@ def test_entropy_coeff_tau_gives_the_gradient_of_f(agents, paper_system, where):
 
 def test_quick_run_writes_the_figure_and_csv(tmp_path):
     """The script end to end in a subprocess (--quick): gap.png, gap.csv with every method and seed."""
-    proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--skip-sbrpg", "--out", str(tmp_path),
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path),
                            "--log-dir", str(tmp_path / "logs")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "gap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -131,10 +133,12 @@ def test_quick_run_writes_the_figure_and_csv(tmp_path):
     with (tmp_path / "gap.csv").open() as fh:
         for row in csv.DictReader(fh):
             runs[row["method"]][int(row["seed"])].append(row)
-    assert {"PPO", "REINFORCE"} <= set(runs)
-    for method in ("PPO", "REINFORCE"):
-        assert sorted(runs[method]) == [0, 1]
-        for rows in runs[method].values():
+    assert set(runs) == {"PPO", "REINFORCE", "SB-RPG"}
+    for method, seeds in runs.items():
+        assert sorted(seeds) == [0, 1]
+        for rows in seeds.values():
             assert float(rows[-1]["gap"]) < float(rows[0]["gap"])
-            assert abs(float(rows[-1]["mc_cost"]) - float(rows[-1]["truncated_cost"])) < 5 * float(rows[-1]["mc_cost_se"])
+            if method != "SB-RPG":      # the agents' own Monte Carlo cost, next to the exact f^(l)
+                last = rows[-1]
+                assert abs(float(last["mc_cost"]) - float(last["truncated_cost"])) < 5 * float(last["mc_cost_se"])
     assert any((tmp_path / "logs").rglob("eval/gap.csv"))            # the CSVLogger got the hook's metrics
