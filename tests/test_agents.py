@@ -23,15 +23,6 @@ from torch_lq.policy import GaussianLinearPolicy
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "torchrl_agents.py"
 
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small tensors on a shared 2-core machine: one intra-op thread is ~10x faster than two."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 @pytest.fixture(scope="module")
 def agents():
     """The experiment script as a module (it is a script, not part of the package)."""

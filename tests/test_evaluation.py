@@ -17,15 +17,6 @@ from torch_lq.policy import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small tensors on a shared 2-core machine: one intra-op thread is ~10x faster than two."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 def _policy_for(system: LQSystem, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """An admissible (K, Σ) away from the optimum: K* + perturbation, Σ = 0.3 I + low rank."""
     g = torch.Generator().manual_seed(seed)
