@@ -60,6 +60,10 @@ _WORKER_OPTIONS = frozenset({
 })
 
 
+#: The per-step statistics of :func:`rollout_statistics` that every batch carries.
+_PER_STEP_KEYS = ("discounted_cost", "discounted_state_moment", "discounted_noise_state", "discounted_noise_moment")
+
+
 def crn_blocks(estimator: str) -> int:
     """Number of rollout blocks per perturbation index i: 4 for ``two_point``, 2 for ``one_point``."""
     if estimator not in ESTIMATORS:
@@ -104,44 +108,44 @@ def rollout_statistics(env: LQEnv, K: torch.Tensor, L: torch.Tensor, *, horizon:
     Returns:
         ``discounted_cost`` [B, l] = γ^t (x_tᵀQx_t + u_tᵀRu_t + τ log π(u_t|x_t)) and
         ``discounted_state_moment`` [B, l, m, m] = γ^t x_t x_tᵀ, whose sums over t are each rollout's
-        f̂ and S_i of Algorithm 1.  With ``store_rollouts``: ``observation`` [B, l, m], ``action``
-        [B, l, n], ``action_noise`` [B, l, n], ``action_log_prob`` [B, l], ``reward`` [B, l, 1] and
-        ``next_observation`` [B, l, m].  A rollout whose state overflowed has +inf (never NaN)
+        f̂ and S_i of Algorithm 1; ``discounted_noise_state`` [B, l, n, m] = γ^t ε_t x_tᵀ and
+        ``discounted_noise_moment`` [B, l, n, n] = γ^t (ε_t ε_tᵀ − I), which have mean zero whatever
+        the policy (ε_t is drawn independently of x_t, with E[ε_t ε_tᵀ] = I), the learner's control
+        variates (see :class:`~torch_lq.objectives.sbrpg.SBRPGLoss`).  With ``store_rollouts``:
+        ``observation`` [B, l, m], ``action`` [B, l, n], ``action_noise`` [B, l, n], ``action_log_prob``
+        [B, l], ``reward`` [B, l, 1] and ``next_observation`` [B, l, m].  A rollout whose state overflowed has +inf (never NaN)
         in its ``discounted_cost``.
     """
     B = env.batch_size[0]
     m, n = env.state_dim, env.action_dim
     dtype, device = env.dtype, env.device
     K, L = K.to(dtype), L.to(dtype)
-    log_norm = L.diagonal(dim1=-2, dim2=-1).abs().log().sum(-1) + 0.5 * n * math.log(2 * math.pi)
-    cost = torch.empty(B, horizon, dtype=dtype, device=device)
-    moment = torch.empty(B, horizon, m, m, dtype=dtype, device=device)
-    raw = _raw_buffers(B, horizon, m, n, dtype, device) if store_rollouts else None
-    x = env.draw_initial_state()
-    for t in range(horizon):
-        eps = env.draw_action_noise()
+    states = torch.empty(B, horizon + 1, m, dtype=dtype, device=device)
+    noise = torch.empty(B, horizon, n, dtype=dtype, device=device)
+    reward = torch.empty(B, horizon, 1, dtype=dtype, device=device)
+    action = torch.empty(B, horizon, n, dtype=dtype, device=device) if store_rollouts else None
+    x = states[:, 0] = env.draw_initial_state()
+    for t in range(horizon):                      # only the dynamics here; the statistics are vectorised below
+        eps = noise[:, t] = env.draw_action_noise()
         u = (L @ eps.unsqueeze(-1) - K @ x.unsqueeze(-1)).squeeze(-1)
-        log_prob = -0.5 * (eps * eps).sum(-1) - log_norm
-        x_next, reward = env.step_tensors(x, u, env.draw_noise())
-        discount = gamma ** t
-        cost[:, t] = discount * (tau * log_prob - reward.squeeze(-1))
-        moment[:, t] = discount * (x.unsqueeze(-1) * x.unsqueeze(-2))
-        if raw is not None:
-            for key, value in (("observation", x), ("action", u), ("action_noise", eps), ("action_log_prob", log_prob),
-                               ("reward", reward), ("next_observation", x_next)):
-                raw[key][:, t] = value
-        x = x_next
-    out = dict(discounted_cost=cost.nan_to_num(nan=math.inf),
-               discounted_state_moment=moment.nan_to_num(nan=math.inf))
-    if raw is not None:
-        out.update(raw)
+        x, reward[:, t] = env.step_tensors(x, u, env.draw_noise())
+        states[:, t + 1] = x
+        if action is not None:
+            action[:, t] = u
+    x, eps = states[:, :horizon], noise
+    discount = gamma ** torch.arange(horizon, dtype=dtype, device=device)
+    log_norm = L.diagonal(dim1=-2, dim2=-1).abs().log().sum(-1) + 0.5 * n * math.log(2 * math.pi)
+    log_prob = -0.5 * (eps * eps).sum(-1) - log_norm.unsqueeze(-1)
+    weight = discount.view(1, horizon, 1, 1)
+    eye = torch.eye(n, dtype=dtype, device=device)
+    out = dict(discounted_cost=(discount * (tau * log_prob - reward.squeeze(-1))).nan_to_num(nan=math.inf),
+               discounted_state_moment=(weight * x.unsqueeze(-1) * x.unsqueeze(-2)).nan_to_num(nan=math.inf),
+               discounted_noise_state=(weight * eps.unsqueeze(-1) * x.unsqueeze(-2)).nan_to_num(nan=math.inf),
+               discounted_noise_moment=weight * (eps.unsqueeze(-1) * eps.unsqueeze(-2) - eye))
+    if store_rollouts:
+        out.update(observation=x, action=action, action_noise=eps, action_log_prob=log_prob, reward=reward,
+                   next_observation=states[:, 1:])
     return out
-
-
-def _raw_buffers(B: int, horizon: int, m: int, n: int, dtype, device) -> dict[str, torch.Tensor]:
-    shapes = dict(observation=(m,), action=(n,), action_noise=(n,), action_log_prob=(), reward=(1,),
-                  next_observation=(m,))
-    return {key: torch.empty(B, horizon, *shape, dtype=dtype, device=device) for key, shape in shapes.items()}
 
 
 def _check_radius(radius) -> tuple[float, float]:
@@ -184,6 +188,9 @@ class PerturbedRolloutCollector(BaseCollector):
     - ``discounted_cost`` [B, l]: γ^t (x_tᵀQx_t + u_tᵀRu_t + τ log π(u_t|x_t)); its sum over time is
       the rollout's f̂, its cost of Algorithm 1 including τ log π;
     - ``discounted_state_moment`` [B, l, m, m]: γ^t x_t x_tᵀ (sum over time: S_i);
+    - ``discounted_noise_state`` [B, l, n, m] = γ^t ε_t x_tᵀ and ``discounted_noise_moment``
+      [B, l, n, n] = γ^t (ε_t ε_tᵀ − I): zero-mean statistics of the policy's own noise ε_t, the
+      loss's control variates;
     - ``("perturbation", "K")`` [B, l, n, m] and ``("perturbation", "L")`` [B, l, n, n]: the
       rollout's perturbation of K and of L (zero where that parameter is not perturbed),
       repeated over time;
@@ -325,20 +332,18 @@ class PerturbedRolloutCollector(BaseCollector):
         over_time = lambda v: v.unsqueeze(1).expand(B, l, *v.shape[1:])     # noqa: E731
         traj_ids = torch.arange(self._iter * B, (self._iter + 1) * B, device=self.env.device)
         self._iter += 1
-        batch = TensorDict(
-            discounted_cost=stats["discounted_cost"], discounted_state_moment=stats["discounted_state_moment"],
-            perturbation=TensorDict(K=over_time(dK), L=over_time(dL), batch_size=[B, l]),
-            policy=TensorDict(K=over_time(K.expand(B, *K.shape)), scale_tril=over_time(L.expand(B, *L.shape)),
-                              batch_size=[B, l]),
-            collector=TensorDict(traj_ids=over_time(traj_ids),
-                                 env_steps=torch.full((B, l), self._frames, device=self.env.device),
-                                 batch_size=[B, l]),
-            batch_size=[B, l], device=self.env.device)
+        entries = {key: stats[key] for key in _PER_STEP_KEYS}
+        entries.update({("perturbation", "K"): over_time(dK), ("perturbation", "L"): over_time(dL),
+                        ("policy", "K"): over_time(K.expand(B, *K.shape)),
+                        ("policy", "scale_tril"): over_time(L.expand(B, *L.shape)),
+                        ("collector", "traj_ids"): over_time(traj_ids),
+                        ("collector", "env_steps"): torch.full((B, l), self._frames, device=self.env.device)})
         if self.store_rollouts:
-            for key in ("observation", "action", "action_noise", "action_log_prob"):
-                batch.set(key, stats[key])
-            batch.set(("next", "reward"), stats["reward"])
-            batch.set(("next", "observation"), stats["next_observation"])
+            entries.update({key: stats[key] for key in ("observation", "action", "action_noise", "action_log_prob")})
+            entries.update({("next", "reward"): stats["reward"], ("next", "observation"): stats["next_observation"]})
+        batch = TensorDict.from_dict({}, batch_size=[B, l], device=self.env.device)
+        for key, value in entries.items():
+            batch.set(key, value)
         batch.refine_names(None, "time")
         return self.postproc(batch) if self.postproc is not None else batch
 

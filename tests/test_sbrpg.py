@@ -1,0 +1,285 @@
+"""SB-RPG: estimators against exact gradients, Σ pull-backs, the loss surrogate, the trainer's budget,
+safeguards, reproducibility and checkpoints, and convergence with the default settings."""
+import copy
+import statistics
+
+import pytest
+import torch
+
+from torch_lq import exact
+from torch_lq.cholesky import sigma_gradient
+from torch_lq.collectors import PerturbedRolloutCollector
+from torch_lq.objectives.sbrpg import DivergedRolloutError, SBRPGLoss
+from torch_lq.optim import PolicyOptimizer
+from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.train_sbrpg import PAPER_SETTINGS, SBRPGTrainer, default_horizon, train_sbrpg
+
+D = torch.float64
+L_PAPER = 12
+K_INIT, SIGMA_INIT = torch.zeros(3, 1, dtype=D), 0.5 * torch.eye(3, dtype=D)
+# a second point, with a correlated Σ so that ∇_Σ f has sizeable off-diagonal entries
+K_OFF = torch.tensor([[0.1], [-0.05], [0.2]], dtype=D)
+SIGMA_OFF = torch.tensor([[0.3, 0.15, 0.0], [0.15, 0.3, 0.15], [0.0, 0.15, 0.3]], dtype=D)
+
+
+def collector_for(system, policy, *, rollouts, estimator="two_point", seed=0):
+    env = PerturbedRolloutCollector.make_env(system, rollouts=rollouts, estimator=estimator, seed=0)
+    blocks = 4 if estimator == "two_point" else 2
+    return PerturbedRolloutCollector(env, policy, frames_per_batch=blocks * rollouts * L_PAPER,
+                                     max_frames_per_traj=L_PAPER, gamma=system.gamma, tau=system.tau,
+                                     estimator=estimator, seed=seed)
+
+
+def estimates(system, K, Sigma, *, rollouts, batches, seed=0, estimator="two_point", **loss_kwargs):
+    policy = GaussianLinearPolicy(K=K, Sigma=Sigma)
+    collector = collector_for(system, policy, rollouts=rollouts, estimator=estimator, seed=seed)
+    loss = SBRPGLoss(policy, gamma=system.gamma, tau=system.tau, **loss_kwargs)
+    return [loss(collector.rollout()) for _ in range(batches)]
+
+
+def exact_gradients(system, K, Sigma, horizon=L_PAPER):
+    """∇_K f^{(l)} and the symmetric ∇_Σ f^{(l)} of the truncated objective, by autograd."""
+    K, Sigma = K.clone().requires_grad_(), Sigma.clone().requires_grad_()
+    exact.truncated_cost(system, K, Sigma, horizon).backward()
+    return K.grad, (Sigma.grad + Sigma.grad.mT) / 2
+
+
+def z_scores(samples, target):
+    stack = torch.stack(samples)
+    return (stack.mean(0) - target) / (stack.std(0) / len(samples) ** 0.5)
+
+
+def cosine(a, b):
+    return float((a * b).sum() / (a.norm() * b.norm()))
+
+
+class TestGradientEstimates:
+    @pytest.mark.parametrize("control_variates", [False, True])
+    @pytest.mark.parametrize("point", ["init", "correlated"])
+    def test_two_point_within_five_standard_errors(self, paper_system, point, control_variates):
+        """Averaged over seeded batches, ĝ_K and the cholesky-pulled-back Ĝ match the exact gradients of
+        the l-step objective (r = 0.02: the smoothing bias is far below the standard error)."""
+        K, Sigma = (K_INIT, SIGMA_INIT) if point == "init" else (K_OFF, SIGMA_OFF)
+        grad_K, grad_Sigma = exact_gradients(paper_system, K, Sigma)
+        outs = estimates(paper_system, K, Sigma, rollouts=200, batches=40, control_variates=control_variates)
+        assert z_scores([o["grad_K"] for o in outs], grad_K).abs().max() < 5
+        assert z_scores([o["grad_Sigma"] for o in outs], grad_Sigma).abs().max() < 5
+
+    def test_one_point_is_unbiased_but_noisy(self, paper_system):
+        grad_K, grad_Sigma = exact_gradients(paper_system, K_INIT, SIGMA_INIT)
+        outs = estimates(paper_system, K_INIT, SIGMA_INIT, rollouts=200, batches=40, estimator="one_point")
+        assert z_scores([o["grad_K"] for o in outs], grad_K).abs().max() < 5
+        assert z_scores([o["grad_Sigma"] for o in outs], grad_Sigma).abs().max() < 5
+        two = estimates(paper_system, K_INIT, SIGMA_INIT, rollouts=200, batches=10)
+        spread = lambda os: torch.stack([o["grad_K"] for o in os]).std(0).norm()      # noqa: E731
+        assert spread(outs) > 10 * spread(two)
+
+    @pytest.mark.parametrize("seed", [0, 1, 2])
+    def test_cosine_at_1000_perturbations(self, paper_system, seed):
+        """At the initial policy, M = 1000 antithetic pairs with the default control variates."""
+        grad_K, grad_Sigma = exact_gradients(paper_system, K_INIT, SIGMA_INIT)
+        out, = estimates(paper_system, K_INIT, SIGMA_INIT, rollouts=1000, batches=1, seed=seed, control_variates=True)
+        assert cosine(out["grad_K"], grad_K) >= 0.99
+        assert cosine(out["grad_Sigma"], grad_Sigma) >= 0.99
+        assert out["variance_ratio_K"] < 0.1           # the noise features carry > 90 % of the K-pair variance
+
+    def test_paper_pullback_differs_off_the_diagonal(self, paper_system):
+        _, grad_Sigma = exact_gradients(paper_system, K_OFF, SIGMA_OFF)
+        off = ~torch.eye(3, dtype=torch.bool)
+        ours = estimates(paper_system, K_OFF, SIGMA_OFF, rollouts=200, batches=60)
+        paper = estimates(paper_system, K_OFF, SIGMA_OFF, rollouts=200, batches=60, pullback="paper")
+        assert z_scores([o["grad_Sigma"] for o in ours], grad_Sigma)[off].abs().max() < 5
+        assert z_scores([o["grad_Sigma"] for o in paper], grad_Sigma)[off].abs().max() > 8
+
+    def test_paper_pullback_halves_off_diagonal_for_diagonal_L(self, paper_system):
+        """For L = cI the (symmetrised) ½L⁻¹ĝ_L is the exact pull-back with its off-diagonal halved."""
+        ours, = estimates(paper_system, K_INIT, SIGMA_INIT, rollouts=50, batches=1, seed=3)
+        paper, = estimates(paper_system, K_INIT, SIGMA_INIT, rollouts=50, batches=1, seed=3, pullback="paper")
+        expected = ours["grad_Sigma"].clone()
+        off = ~torch.eye(3, dtype=torch.bool)
+        expected[off] /= 2
+        torch.testing.assert_close(paper["grad_Sigma"], expected, rtol=1e-12, atol=1e-14)
+
+
+class TestPullbackAndSurrogate:
+    @pytest.mark.parametrize("n", [1, 2, 4])
+    def test_pullback_inverts_the_cholesky_map(self, n):
+        """sigma_gradient(L, ∇_L f(LLᵀ)) = ∇_Σ f for f(Σ) = tr(AΣ) + ½tr(ΣBΣ) − log det Σ (autograd, 1e-10)."""
+        g = torch.Generator().manual_seed(n)
+        A, B = torch.randn(n, n, generator=g, dtype=D), torch.randn(n, n, generator=g, dtype=D)
+        B = B @ B.mT
+        f = lambda S: (A * S).sum() + 0.5 * (S * (B @ S)).sum() - torch.logdet(S)      # noqa: E731
+        L = (torch.randn(n, n, generator=g, dtype=D).tril(-1) + torch.diag(1 + torch.rand(n, generator=g, dtype=D)))
+        L = L.requires_grad_()
+        f(L @ L.mT).backward()
+        Sigma = (L @ L.mT).detach().requires_grad_()
+        f(Sigma).backward()
+        expected = (Sigma.grad + Sigma.grad.mT) / 2
+        torch.testing.assert_close(sigma_gradient(L.detach(), L.grad.tril()), expected, rtol=1e-10, atol=1e-10)
+
+    @pytest.mark.parametrize("pullback", ["cholesky", "paper"])
+    def test_surrogate_gradients_realise_the_update(self, paper_system, pullback):
+        """K.grad = ĝ_K Ŝ⁻¹ and the optimizer's exact pull-back of L_raw.grad recovers Ĝ (1e-10)."""
+        policy = GaussianLinearPolicy(K=K_OFF, Sigma=SIGMA_OFF)
+        loss = SBRPGLoss(policy, gamma=paper_system.gamma, tau=paper_system.tau, pullback=pullback)
+        out = loss(collector_for(paper_system, policy, rollouts=50).rollout())
+        out["loss_objective"].backward()
+        torch.testing.assert_close(out["loss_objective"].detach(), out["cost_estimate"])
+        torch.testing.assert_close(policy.K.grad, out["grad_K"] @ torch.linalg.inv(out["state_covariance"]),
+                                   rtol=1e-12, atol=1e-14)
+        optimizer = PolicyOptimizer(policy, lr_K=0.1, lr_Sigma=0.1)
+        torch.testing.assert_close(optimizer.sigma_gradient(), out["grad_Sigma"], rtol=1e-10, atol=1e-10)
+
+    def test_stacked_worker_batches_give_the_mean(self, paper_system):
+        policy = GaussianLinearPolicy(K=K_OFF, Sigma=SIGMA_OFF)
+        collector = collector_for(paper_system, policy, rollouts=20)
+        loss = SBRPGLoss(policy, gamma=paper_system.gamma, tau=paper_system.tau)
+        b1, b2 = collector.rollout(), collector.rollout()
+        both = loss(torch.stack([b1, b2]))
+        for key in ("grad_K", "grad_Sigma", "state_covariance", "cost_estimate"):
+            torch.testing.assert_close(both[key], (loss(b1)[key] + loss(b2)[key]) / 2)
+
+    def test_bad_batches(self, paper_system):
+        policy = GaussianLinearPolicy(K=K_OFF, Sigma=SIGMA_OFF)
+        loss = SBRPGLoss(policy, gamma=paper_system.gamma, tau=paper_system.tau, control_variates=True)
+        batch = collector_for(paper_system, policy, rollouts=20).rollout()
+        broken = batch.clone()
+        broken["discounted_cost"][3, 2] = float("inf")
+        with pytest.raises(DivergedRolloutError, match="non-finite"):
+            loss(broken)
+        with pytest.raises(ValueError, match="discounted_state_moment"):
+            loss(batch.exclude("discounted_state_moment"))
+        one_point = collector_for(paper_system, policy, rollouts=20, estimator="one_point").rollout()
+        with pytest.raises(ValueError, match="two-point"):
+            loss(one_point)
+        with pytest.raises(ValueError, match="pullback"):
+            SBRPGLoss(policy, gamma=0.5, tau=0.1, pullback="sqrt")
+
+
+class TestTrainer:
+    def test_budget_is_a_hard_cap(self, paper_system):
+        budget = 123_457
+        result = train_sbrpg(paper_system, budget=budget, seed=0)
+        per_batch = 4 * 100 * default_horizon(paper_system.gamma)
+        assert result.env_steps <= budget < result.env_steps + per_batch
+        steps = [row["env_steps"] for row in result.history]
+        assert steps[0] == 0 and steps == sorted(steps) and steps[-1] == result.env_steps
+        assert result.history[0]["iteration"] == 0 and len(result.history) == result.history[-1]["iteration"] + 1
+
+    def test_default_horizon(self):
+        assert default_horizon(0.5) == 12 and default_horizon(0.9) == 79
+
+    @staticmethod
+    def _trajectory(trainer, iterations):
+        out = []
+        for _ in range(iterations):
+            trainer.step()
+            out.append((trainer.policy.K.detach().clone(), trainer.policy.L_raw.detach().clone(),
+                        *trainer.averaged_parameters()))
+        return out
+
+    def test_same_seed_gives_bitwise_identical_trajectories(self, random_system):
+        kw = dict(budget=10 ** 7, rollouts=20, horizon=30)
+        a = self._trajectory(SBRPGTrainer(random_system, seed=5, **kw), 12)
+        b = self._trajectory(SBRPGTrainer(random_system, seed=5, **kw), 12)
+        c = self._trajectory(SBRPGTrainer(random_system, seed=6, **kw), 12)
+        assert all(torch.equal(x, y) for ra, rb in zip(a, b) for x, y in zip(ra, rb))
+        assert not torch.equal(a[-1][0], c[-1][0])
+
+    def test_checkpoint_resume_gives_the_same_continuation(self, random_system):
+        kw = dict(budget=10 ** 7, rollouts=20, horizon=30)
+        first = SBRPGTrainer(random_system, seed=1, **kw)
+        self._trajectory(first, 6)
+        state = copy.deepcopy(first.state_dict())
+        expected = self._trajectory(first, 6)
+        resumed = SBRPGTrainer(random_system, seed=999, **kw)
+        resumed.load_state_dict(state)
+        got = self._trajectory(resumed, 6)
+        assert all(torch.equal(x, y) for ra, rb in zip(expected, got) for x, y in zip(ra, rb))
+        assert resumed.env_steps == first.env_steps and resumed.iteration == first.iteration
+
+    def test_exploding_step_is_rejected_and_halved(self, random_system):
+        """Fixed η₁ = 50 would make K unstable; the common-random-number test rejects it until it is safe."""
+        trainer = SBRPGTrainer(random_system, budget=10 ** 7, rollouts=50, horizon=40, step_rule="fixed",
+                               lr_K=50.0, lr_Sigma=0.1, decay=0.0, seed=0)
+        info = trainer.step()
+        assert info["rejected_steps"] >= 1 and trainer.scale < 1 and trainer.probe_steps > 0
+        K = trainer.policy.K.detach()
+        assert torch.isfinite(K).all() and not torch.equal(K, torch.zeros_like(K))
+        assert float(exact.spectral_radius(random_system, K)) < 1           # (reporting only: the step is safe)
+
+    def test_sigma_trust_region_keeps_sigma_positive_definite(self, paper_system):
+        trainer = SBRPGTrainer(paper_system, budget=10 ** 7, rollouts=20, step_rule="fixed", lr_K=0.1,
+                               lr_Sigma=1e3, decay=0.0, probe_rollouts=0, seed=0)
+        for _ in range(5):
+            old = trainer.policy.scale_tril.detach().clone()
+            trainer.step()
+            new = trainer.policy.Sigma.detach()
+            Linv = torch.linalg.inv(old)
+            ratio = torch.linalg.eigvalsh(Linv @ new @ Linv.mT)
+            assert ratio.min() >= 0.5 - 1e-9 and ratio.max() <= 2 + 1e-9
+
+    def test_nan_never_enters_the_parameters(self, paper_system):
+        trainer = SBRPGTrainer(paper_system, budget=10 ** 7, rollouts=20, seed=0)
+        trainer.step()
+        before_last = trainer.previous
+        rollout = trainer.collector.rollout
+
+        def poisoned():
+            batch = rollout()
+            batch["discounted_cost"][0, 0] = float("nan")
+            return batch
+
+        trainer.collector.rollout = poisoned
+        trainer.step()
+        assert torch.equal(trainer.policy.K.detach(), before_last[0])      # the last step was reverted
+        trainer.collector.rollout = rollout
+        for _ in range(3):
+            trainer.step()
+        assert all(torch.isfinite(p).all() for p in trainer.policy.parameters())
+
+    def test_paper_settings_run_the_printed_algorithm(self, paper_system):
+        trainer = SBRPGTrainer(paper_system, budget=200_000, seed=0, **PAPER_SETTINGS)
+        assert trainer.collector.estimator == "one_point" and trainer.loss.pullback == "paper"
+        result = train_sbrpg(paper_system, budget=200_000, seed=0, **PAPER_SETTINGS)
+        assert result.env_steps <= 200_000 and 0 < result.relative_error < result.history[0]["rel_error"]
+
+    def test_bad_settings(self, paper_system):
+        with pytest.raises(ValueError, match="step_rule"):
+            SBRPGTrainer(paper_system, budget=10, step_rule="adam")
+        with pytest.raises(ValueError, match="lr_K"):
+            SBRPGTrainer(paper_system, budget=10, lr_K=-1.0)
+        with pytest.raises(exact.UnstableGainError):
+            SBRPGTrainer(paper_system, budget=10, K0=torch.full((3, 1), 40.0))
+
+
+# ---------------------------------------------------------------------------------------------
+# convergence with the default settings (same defaults for both systems)
+def _error_within(result, steps):
+    return [row["rel_error"] for row in result.history if row["env_steps"] <= steps][-1]
+
+
+def test_paper_system_converges(paper_system):
+    """Reduced scale of the 5-seed claims (≤ 1e-2 within 1e6, ≤ 1e-3 within 1e7): 2 seeds, ≤ 1e-3 within 1e6."""
+    for seed in range(2):
+        result = train_sbrpg(paper_system, budget=1_000_000, seed=seed)
+        assert _error_within(result, 1_000_000) <= 1e-3
+
+
+def test_random_system_converges(random_system):
+    """Reduced scale of the claim ≤ 5e-2 within 1e7 from the (stabilising) zero gain: 1 seed, 1e6 steps."""
+    result = train_sbrpg(random_system, budget=1_000_000, seed=0)
+    assert result.relative_error <= 5e-2
+
+
+@pytest.mark.slow
+def test_paper_system_converges_five_seeds(paper_system):
+    results = [train_sbrpg(paper_system, budget=10_000_000, seed=seed) for seed in range(5)]
+    assert statistics.median(_error_within(r, 1_000_000) for r in results) <= 1e-2
+    assert statistics.median(_error_within(r, 10_000_000) for r in results) <= 1e-3
+
+
+@pytest.mark.slow
+def test_random_system_converges_five_seeds(random_system):
+    errors = [train_sbrpg(random_system, budget=10_000_000, seed=seed).relative_error for seed in range(5)]
+    assert statistics.median(errors) <= 5e-2 and max(errors) <= 5e-2

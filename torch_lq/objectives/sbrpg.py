@@ -1,0 +1,265 @@
+"""Sample-based regularised policy gradient (SB-RPG, paper Algorithm 1) as a TorchRL ``LossModule``."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from torch_lq.cholesky import paper_sigma_gradient, sigma_gradient
+from torch_lq.policy import GaussianLinearPolicy
+
+__all__ = ["PULLBACKS", "SBRPGLoss", "DivergedRolloutError"]
+
+#: The Σ pull-backs of DESIGN.md §4.1: the exact inverse of the Cholesky map, and the paper's ½L⁻¹ĝ_L.
+PULLBACKS = ("cholesky", "paper")
+
+
+class DivergedRolloutError(RuntimeError):
+    """A batch's rollout costs or state moments, or the estimates made from them, are not finite
+    (a perturbed policy's state diverged)."""
+
+
+class SBRPGLoss(LossModule):
+    """The zeroth-order gradient estimates of Diaz, Li & Zhang's Algorithm 1 from a collected batch.
+
+    The batch is one of :class:`~torch_lq.collectors.PerturbedRolloutCollector`'s (any leading
+    dims, e.g. [workers, B, l] from ``MultiSyncCollector``).  With f̂_i = Σ_t γ^t(x_tᵀQx_t +
+    u_tᵀRu_t + τ log π(u_t|x_t)) the cost of rollout i, ΔK_i and ΔL_i its perturbations and
+    d₁ = nm, d₂ = n(n+1)/2 (DESIGN.md §3):
+
+        ĝ_K = d₁ · mean_{i: ΔK_i ≠ 0} f̂_i ΔK_i / ‖ΔK_i‖²,    ĝ_L = d₂ · mean_{i: ΔL_i ≠ 0} f̂_i ΔL_i / ‖ΔL_i‖²,
+        Ŝ  = mean_i Σ_t γ^t x_t x_tᵀ   (over all rollouts of the batch).
+
+    One formula serves both estimators: over antithetic pairs ±U_i it is the two-point estimate
+    (d₁/2r₁²) mean (f̂(K+U_i) − f̂(K−U_i)) U_i, over single draws the paper's one-point estimate
+    (d₁/r₁²) mean f̂(K+U_i) U_i.  ĝ_L is pulled back to a symmetric Ĝ ≈ ∇_Σ f:
+
+    - ``pullback="cholesky"`` (default): Ĝ = the exact inverse of ∇_L f = tril(2 G L)
+      (:func:`torch_lq.cholesky.sigma_gradient`);
+    - ``pullback="paper"``: Ĝ = sym(½ L⁻¹ ĝ_L), the paper's formula symmetrised (DESIGN.md §4.1:
+      it halves off-diagonal entries for diagonal L), kept to show the difference.
+
+    **Control variates** (``control_variates=True``, two-point batches only).  The learner knows its
+    own action noise ε_t (u_t = −Kx_t + Lε_t), which is independent of x_t with E[ε_t ε_tᵀ] = I, so
+    W_i = Σ_t γ^t ε_t x_tᵀ and E_i = Σ_t γ^t (ε_t ε_tᵀ − I) have mean zero, whatever the system.
+    They carry most of the noise of the antithetic differences: expanding u_t^±ᵀRu_t^± gives
+    Δ_i = f̂(K+U_i) − f̂(K−U_i) ∋ −4⟨RL, U_i x_t ε_tᵀ⟩ and, for the L-pairs, terms in V_i ε_t x_tᵀ and
+    V_i ε_t ε_tᵀ.  So each pair's difference is replaced by Δ_i − ⟨β, z_i⟩ with the zero-mean
+    features z_i = U_i(W_i⁺ + W_i⁻)ᵀ (K-pairs) or (V_i E_i, V_i(W_i⁺ + W_i⁻)) (L-pairs) and β
+    fitted by least squares on the other half of the pairs (cross-fitting, so the estimate stays
+    unbiased); where the cross-fitted residuals are not smaller than the raw differences the
+    features are not used.  On the paper's system this removes 50–99 % of the variance; on systems
+    dominated by dynamics noise it does little.  No system matrix enters: β is estimated.
+
+    ``loss_objective`` has the value mean_i f̂_i and, as in :class:`~torch_lq.objectives.RPGLoss`,
+    the surrogate gradients that :class:`~torch_lq.optim.PolicyOptimizer` turns into the updates
+    K ← K − η₁ ĝ_K Ŝ⁻¹, Σ ← Σ − η₂ Σ Ĝ Σ:
+
+    - ``K.grad`` = ĝ_K Ŝ⁻¹ (preconditioned, eq. (4));
+    - ``L_raw.grad`` = the gradient of ⟨Ĝ, L Lᵀ⟩ through the policy's parameterisation, i.e. the
+      raw-parameter form of tril(2 Ĝ L), whose exact pull-back is Ĝ again.  For the ``cholesky``
+      pull-back that is ĝ_L itself; for ``paper`` it is the ∇_L whose exact pull-back is the paper's
+      (symmetrised) ½L⁻¹ĝ_L, so the same optimizer applies either.
+
+    Output keys (all but ``loss_objective`` detached):
+
+    - ``loss_objective`` (scalar), ``cost_estimate`` = mean f̂ and ``cost_stderr`` (its naive
+      standard error, ignoring the common-random-number correlation);
+    - ``grad_K`` = ĝ_K [n, m], ``grad_Sigma`` = Ĝ [n, n], ``grad_norm_K``, ``grad_norm_Sigma``;
+    - ``state_covariance`` = Ŝ [m, m];
+    - ``control_curvature`` = M̂ = (1 − γ)/(1 − γ^l) · Ĝ + (τ/2) Σ⁻¹ [n, n]: since
+      ∇_Σ f = (M_K − (τ/2)Σ⁻¹)/(1 − γ) (DESIGN.md §2, whose factor 1/(1−γ) becomes (1−γ^l)/(1−γ)
+      for l-step rollouts up to O(γ^l)), the Σ-gradient estimate is also a model-free estimate of
+      the curvature M_K that bounds the safe K-step (η₁ < 1/‖M_K‖); the SB-RPG trainer uses it to
+      normalise its step sizes;
+    - ``variance_ratio_K``, ``variance_ratio_Sigma``: Σ(Δ_i − ⟨β, z_i⟩)² / Σ Δ_i² of the control
+      variates (1 when they are off or unused);
+    - ``rollouts`` (number in the batch) and ``env_steps`` (the collectors' environment-step
+      counts after this batch, summed over workers).
+
+    Args:
+        policy: the policy being trained (no population dims); its Parameters are shared.
+        gamma: discount γ.
+        tau: temperature τ ≥ 0.
+        pullback: ``"cholesky"`` or ``"paper"``.
+        control_variates: use the noise control variates (needs two-point batches).
+
+    Raises (from forward):
+        DivergedRolloutError: a rollout cost or state moment, or an estimate made from them, is not finite.
+        ValueError: the batch perturbs neither K nor L, or misses a key.
+
+    Examples:
+        >>> from torch_lq import LQSystem
+        >>> from torch_lq.policy import GaussianLinearPolicy
+        >>> from torch_lq.collectors import PerturbedRolloutCollector
+        >>> from torch_lq.optim import PolicyOptimizer
+        >>> system = LQSystem.paper()
+        >>> policy = GaussianLinearPolicy(3, 1)
+        >>> env = PerturbedRolloutCollector.make_env(system, rollouts=100, seed=0)
+        >>> collector = PerturbedRolloutCollector(env, policy, frames_per_batch=4 * 100 * 12, max_frames_per_traj=12,
+        ...                                       gamma=system.gamma, tau=system.tau, total_frames=4 * 100 * 12 * 5)
+        >>> loss = SBRPGLoss(policy, gamma=system.gamma, tau=system.tau)
+        >>> optim = PolicyOptimizer(policy, lr_K=0.2, lr_Sigma=0.2)
+        >>> for batch in collector:
+        ...     out = loss(batch); out["loss_objective"].backward(); optim.step(); optim.zero_grad()
+        ...     collector.update_policy_weights_()
+        >>> bool(out["cost_estimate"] < 3.0)
+        True
+    """
+
+    actor_network: GaussianLinearPolicy
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+
+    @dataclass
+    class _AcceptedKeys:
+        """Batch keys read by the loss (see :class:`~torch_lq.collectors.PerturbedRolloutCollector`)."""
+
+        cost: NestedKey = "discounted_cost"
+        state_moment: NestedKey = "discounted_state_moment"
+        perturbation_K: NestedKey = ("perturbation", "K")
+        perturbation_L: NestedKey = ("perturbation", "L")
+        scale_tril: NestedKey = ("policy", "scale_tril")
+        env_steps: NestedKey = ("collector", "env_steps")
+        noise_state: NestedKey = "discounted_noise_state"
+        noise_moment: NestedKey = "discounted_noise_moment"
+
+    default_keys = _AcceptedKeys
+    default_value_estimator = None
+    out_keys = ["loss_objective", "cost_estimate", "cost_stderr", "grad_K", "grad_Sigma", "grad_norm_K",
+                "grad_norm_Sigma", "state_covariance", "control_curvature", "variance_ratio_K",
+                "variance_ratio_Sigma", "rollouts", "env_steps"]
+
+    def __init__(self, policy: GaussianLinearPolicy, *, gamma: float, tau: float, pullback: str = "cholesky",
+                 control_variates: bool = False) -> None:
+        if not isinstance(policy, GaussianLinearPolicy):
+            raise TypeError(f"policy must be a GaussianLinearPolicy, got {type(policy).__name__}")
+        if policy.K.ndim != 2:
+            raise ValueError(f"policy.K must have shape [n, m] (no population dims), got {tuple(policy.K.shape)}")
+        if pullback not in PULLBACKS:
+            raise ValueError(f"pullback must be one of {PULLBACKS}, got {pullback!r}")
+        if not 0.0 < gamma < 1.0:
+            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
+        if tau < 0:
+            raise ValueError(f"tau must be ≥ 0, got {tau!r}")
+        super().__init__()
+        self.convert_to_functional(policy, "actor_network")
+        self.gamma, self.tau, self.pullback = float(gamma), float(tau), pullback
+        self.control_variates = bool(control_variates)
+
+    @property
+    def in_keys(self) -> list:
+        names = [name for name in vars(self._AcceptedKeys()) if self.control_variates or not name.startswith("noise")]
+        return [getattr(self.tensor_keys, name) for name in names]
+
+    def _get(self, batch: TensorDictBase, name: str) -> torch.Tensor:
+        key = getattr(self.tensor_keys, name)
+        value = batch.get(key, None)
+        if value is None:
+            raise ValueError(f"the key {key!r} was not found in the input tensordict; SBRPGLoss expects a batch from "
+                             f"PerturbedRolloutCollector (or set_keys({name}=...))")
+        return value
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """The gradient estimates, Ŝ, M̂ and the surrogate loss from one batch (class docstring)."""
+        if tensordict.batch_dims < 2:
+            raise ValueError(f"SBRPGLoss expects a batch of shape [..., rollouts, time], got {tuple(tensordict.shape)}")
+        with torch.no_grad():
+            stats = self._estimates(tensordict)
+        K_param, L_raw = self.actor_network_params["K"], self.actor_network_params["L_raw"]
+        L_theta = self.actor_network.raw_to_cholesky(L_raw)
+        surrogate = (stats["direction_K"] * K_param).sum() + (stats["grad_Sigma"] * (L_theta @ L_theta.mT)).sum()
+        out = TensorDict(loss_objective=stats["cost_estimate"] + (surrogate - surrogate.detach()), batch_size=[])
+        for key in self.out_keys[1:]:
+            out.set(key, stats[key])
+        return out
+
+    def _estimates(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        cost = self._get(batch, "cost").sum(-1).flatten()                           # f̂_i   [N]
+        moment = self._get(batch, "state_moment").sum(-3).flatten(0, -3)            # S_i   [N, m, m]
+        if not (torch.isfinite(cost).all() and torch.isfinite(moment).all()):
+            raise DivergedRolloutError(f"{int((~torch.isfinite(cost)).sum())} of {cost.numel()} rollouts have a "
+                                       f"non-finite cost: a perturbed policy's state overflowed")
+        dK = self._get(batch, "perturbation_K").select(-3, 0).flatten(0, -3)         # [N, n, m]
+        dL = self._get(batch, "perturbation_L").select(-3, 0).flatten(0, -3)         # [N, n, n]
+        L = self._get(batch, "scale_tril").reshape(-1, *dL.shape[-2:])[0]
+        horizon = batch.shape[-1]
+        d_L = dL.shape[-1] * (dL.shape[-1] + 1) // 2
+        if self.control_variates:
+            (grad_K, ratio_K), (grad_L, ratio_L) = self._antithetic_with_control_variates(batch, cost, dK, dL, d_L)
+        else:
+            grad_K = self._zeroth_order(cost, dK, "perturbation_K")
+            grad_L = self._zeroth_order(cost, dL, "perturbation_L", dim=d_L)
+            ratio_K = ratio_L = torch.ones((), dtype=cost.dtype)
+        if self.pullback == "cholesky":
+            G = sigma_gradient(L, grad_L)
+        else:
+            G = paper_sigma_gradient(L, grad_L)
+            G = (G + G.mT) / 2
+        S = moment.mean(0)
+        S = (S + S.mT) / 2
+        Sigma_inv = torch.cholesky_inverse(L)
+        curvature = (1 - self.gamma) / (1 - self.gamma ** horizon) * G + 0.5 * self.tau * Sigma_inv
+        if not all(torch.isfinite(v).all() for v in (grad_K, G, S)):
+            raise DivergedRolloutError("the gradient estimates are not finite (rollout costs too large to combine): "
+                                       "a perturbed policy's state diverged")
+        env_steps = self._get(batch, "env_steps").reshape(-1, *batch.shape[-2:])[:, 0, 0].sum()
+        return dict(cost_estimate=cost.mean(), cost_stderr=cost.std() / cost.numel() ** 0.5, grad_K=grad_K,
+                    direction_K=torch.linalg.solve(S, grad_K.mT).mT, grad_Sigma=G,
+                    grad_norm_K=torch.linalg.matrix_norm(grad_K), grad_norm_Sigma=torch.linalg.matrix_norm(G),
+                    state_covariance=S, control_curvature=(curvature + curvature.mT) / 2,
+                    variance_ratio_K=ratio_K, variance_ratio_Sigma=ratio_L,
+                    rollouts=torch.tensor(cost.numel()), env_steps=env_steps)
+
+    def _zeroth_order(self, cost: torch.Tensor, delta: torch.Tensor, name: str, dim: int | None = None) -> torch.Tensor:
+        """d · mean_{i: Δ_i ≠ 0} f̂_i Δ_i / ‖Δ_i‖² (d = dimension of the perturbed parameter)."""
+        sq_norm = (delta * delta).sum((-2, -1))
+        mask = sq_norm > 0
+        if not mask.any():
+            raise ValueError(f"no rollout of the batch has a non-zero {getattr(self.tensor_keys, name)!r}")
+        dim = delta[0].numel() if dim is None else dim
+        weights = cost[mask] / sq_norm[mask]
+        return dim * (weights.view(-1, 1, 1) * delta[mask]).mean(0)
+
+    def _antithetic_with_control_variates(self, batch, cost, dK, dL, d_L):
+        """(ĝ_K, ratio), (ĝ_L, ratio) from the antithetic pairs with cross-fitted noise control variates."""
+        B = batch.shape[-2]
+        if B % 4:
+            raise ValueError(f"control variates need two-point batches ([..., 4M, l]), got {tuple(batch.shape)}")
+        blocks = lambda v: v.reshape(-1, 4, B // 4, *v.shape[1:]).transpose(0, 1).flatten(1, 2)   # noqa: E731
+        f, dK, dL = blocks(cost), blocks(dK), blocks(dL)
+        W = blocks(self._get(batch, "noise_state").sum(-3).flatten(0, -3))            # Σ_t γ^t ε_t x_tᵀ
+        E = blocks(self._get(batch, "noise_moment").sum(-3).flatten(0, -3))           # Σ_t γ^t (ε_t ε_tᵀ − I)
+        U, V = dK[0], dL[2]
+        if not (torch.equal(dK[1], -U) and torch.equal(dL[3], -V) and not dK[2:].any() and not dL[:2].any()):
+            raise ValueError("control variates need the two-point layout [K+U, K−U, (K, L+V), (K, L−V)] of "
+                             "PerturbedRolloutCollector(estimator='two_point')")
+        z_K = (U @ (W[0] + W[1]).mT).flatten(1)
+        z_L = torch.cat([(V @ E[2]).flatten(1), (V @ (W[2] + W[3])).flatten(1)], dim=1)
+        out = []
+        for diff, delta, z, dim in ((f[0] - f[1], U, z_K, U[0].numel()), (f[2] - f[3], V, z_L, d_L)):
+            diff, ratio = _cross_fitted(diff, z)
+            sq_norm = (delta * delta).sum((-2, -1))
+            out.append((dim / 2 * ((diff / sq_norm).view(-1, 1, 1) * delta).mean(0), ratio))
+        return out
+
+
+def _cross_fitted(y: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """y − zβ̂ with β̂ fitted by least squares on the other half (even/odd pairs), and the ratio Σres²/Σy².
+
+    Returns y itself (ratio 1) when a half has fewer than twice as many samples as features, or when
+    the cross-fitted residuals are not smaller than y.
+    """
+    one = torch.ones((), dtype=y.dtype, device=y.device)
+    if len(y) < 4 * (z.shape[1] + 1):
+        return y, one
+    res = torch.empty_like(y)
+    folds = (torch.arange(0, len(y), 2, device=y.device), torch.arange(1, len(y), 2, device=y.device))
+    for fit, apply in (folds, folds[::-1]):
+        beta = torch.linalg.lstsq(z[fit], y[fit].unsqueeze(-1)).solution
+        res[apply] = y[apply] - (z[apply] @ beta).squeeze(-1)
+    ratio = (res * res).sum() / (y * y).sum().clamp_min(torch.finfo(y.dtype).tiny)
+    return (res, ratio) if ratio < 1 else (y, one)

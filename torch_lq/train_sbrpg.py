@@ -1,0 +1,391 @@
+"""SB-RPG training (paper Algorithm 1, DESIGN.md §3): defaults that need no per-system tuning.
+
+One iteration is TorchRL's usual step: a batch from
+:class:`~torch_lq.collectors.PerturbedRolloutCollector`, :class:`~torch_lq.objectives.sbrpg.SBRPGLoss`
+on it, ``loss_objective.backward()``, a :class:`~torch_lq.optim.PolicyOptimizer` step
+K ← K − η₁ ĝ_K Ŝ⁻¹, Σ ← Σ − η₂ Σ Ĝ Σ.  Around it, everything the algorithm needs uses rollouts only
+(the system's matrices are used to simulate the environment and, in the history rows, to report
+the exact cost; never to choose a step):
+
+- **Step sizes normalised by estimated curvature** (``step_rule="normalized"``, default).  The
+  K-step behaves like K ← K − 2η₁E_K and is a guaranteed descent step for η₁ < 1/‖M_K‖
+  (DESIGN.md §3); the Σ-step is stable while η₂(1−γ^l)/(1−γ)·λ_max(ΣM_K) stays below 1.  M_K is
+  estimated from the same rollouts, from the Σ-gradient estimate itself:
+  M̂ = (1−γ)/(1−γ^l)·Ĝ + (τ/2)Σ⁻¹ (SBRPGLoss's ``control_curvature``), smoothed by an
+  exponential moving average M̄.  Then
+
+      η₁ = c₁ s_t / ‖M̄‖₂,     η₂ = c₂ s_t (1−γ) / ((1−γ^l) · max(‖Lᵀ M̄ L‖₂, τ/2)),
+
+  with c₁ = ``lr_K``, c₂ = ``lr_Sigma`` (default ½: near the optimum both steps then contract the
+  error by about ½ per iteration) and the decay s_t = (t₀/(t₀+t))^α (α = ``decay`` = 0.75,
+  t₀ = ``decay_start`` = 20 iterations).  ``step_rule="fixed"``: η₁ = c₁ s_t, η₂ = c₂ s_t.
+- **Iterate averaging** beats the noise floor of the last iterate: the returned policy is the
+  polynomial-decay (Polyak–Ruppert) average θ̄_t = (1 − w_t) θ̄_{t−1} + w_t θ_t, w_t = (q+1)/(t+q)
+  (q = ``averaging`` = 2; weights ∝ t², an anytime version of averaging the last part of the run),
+  of K and of Σ (a convex combination of positive definite matrices is positive definite).
+- **Safeguards.**  Σ stays positive definite by a multiplicative trust region: η₂ is capped so that
+  the eigenvalues of Σ^{-½} Σ' Σ^{-½} = I − η₂ LᵀĜL lie in [½, 2].  Each candidate step is tested
+  on common random numbers against the current policy (``probe_rollouts`` P rollouts of each, on
+  the same x₀ and noise): if the mean cost increase exceeds ``max_increase``·mean|f̂| or is not
+  finite, the step is rejected, the step scale halved and the test repeated (at most
+  ``max_retries`` times); after an accepted step the scale doubles back towards 1.  A step that
+  moves K by at most r₁ and L by at most r₂ skips the test: the batch has just evaluated the cost
+  at that distance in M random directions (near convergence almost every step is that small).  A batch whose
+  rollouts diverged (:class:`~torch_lq.objectives.sbrpg.DivergedRolloutError`) reverts the last
+  accepted step and halves the scale.  Non-finite values never reach the parameters.
+- **Budget**: ``budget`` is a hard cap on environment steps (every transition of every rollout,
+  tests included): an iteration starts only if its batch fits and a cost test runs only if it
+  fits (otherwise the step is not taken).
+
+The paper's own settings (one-point estimator, paper pull-back, fixed steps, no averaging, no
+probe) are :data:`PAPER_SETTINGS`: ``train_sbrpg(system, budget=..., **PAPER_SETTINGS)``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict
+
+import torch
+import tqdm
+
+from torch_lq import exact
+from torch_lq.collectors.perturbed import PerturbedRolloutCollector, crn_blocks, rollout_statistics
+from torch_lq.env import LQEnv
+from torch_lq.objectives.sbrpg import DivergedRolloutError, SBRPGLoss
+from torch_lq.optim import NonPositiveDefiniteError, PolicyOptimizer
+from torch_lq.system import LQSystem
+from torch_lq.train_rpg import initial_policy
+from torch_lq.training import TrainResult, progress_row
+
+__all__ = ["SBRPGTrainer", "train_sbrpg", "default_horizon", "STEP_RULES", "DEFAULTS", "PAPER_SETTINGS",
+           "HORIZON_TOLERANCE"]
+
+#: ``step_rule`` values: step sizes normalised by the estimated curvature, or fixed.
+STEP_RULES = ("normalized", "fixed")
+
+#: The default horizon is the smallest l with γ^l ≤ this (l = 12 for γ = 0.5, 79 for γ = 0.9).
+HORIZON_TOLERANCE = 2.0 ** -12
+
+#: Default settings of :func:`train_sbrpg` (the same for every system).
+DEFAULTS = dict(rollouts=100, horizon=None, radius=None, estimator="two_point", pullback="cholesky",
+                step_rule="normalized", lr_K=0.5, lr_Sigma=0.5, decay=0.75, decay_start=20, averaging=2.0,
+                curvature_ema=0.1, probe_rollouts=None, max_increase=0.25, max_retries=10)
+
+#: The paper's Algorithm 1 as printed: one-point estimates, the paper's Σ pull-back ½L⁻¹ĝ_L, constant
+#: step sizes, r = 0.1, the last iterate, no cost test (the Σ trust region and the NaN guard stay on).
+#: The paper does not report its grid-searched step sizes.  On its system (M = 100, l = 12) without the
+#: cost test, η₁ = η₂ = 0.05 diverged within 40 iterations, 0.02 and 0.01 did not (4 seeds, 4·10⁶ steps);
+#: 0.01, the safer, ends at 1–9 % relative error, the paper's "about 5 %".
+PAPER_SETTINGS = dict(estimator="one_point", pullback="paper", step_rule="fixed", lr_K=0.01, lr_Sigma=0.01,
+                      radius=0.1, decay=0.0, averaging=None, probe_rollouts=0)
+
+
+def default_horizon(gamma: float) -> int:
+    """The smallest l with γ^l ≤ :data:`HORIZON_TOLERANCE` (the truncation then shifts f's minimiser by
+    a relative cost of order γ^{2l})."""
+    return max(1, math.ceil(math.log(HORIZON_TOLERANCE) / math.log(gamma) - 1e-9))
+
+
+def _check_number(name: str, value, *, low: float = 0.0, allow_zero: bool = True) -> float:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or value < low or (value == low and not allow_zero):
+        bound = f"≥ {low:g}" if allow_zero else f"> {low:g}"
+        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
+    return float(value)
+
+
+class SBRPGTrainer:
+    """The SB-RPG loop with its step-size rule, averaging and safeguards (see the module docstring).
+
+    Args:
+        system: the LQ system simulated by the environment.
+        budget: hard cap on environment steps.
+        rollouts: M, perturbations of K and of L per iteration (two_point: 4M rollouts, one_point: 2M).
+        horizon: rollout length l (default :func:`default_horizon` of γ).
+        radius: r (r₁ = r₂) or (r₁, r₂) (default: 0.02 for two_point, 0.1 for one_point).
+        estimator: ``"two_point"`` or ``"one_point"``.
+        pullback: ``"cholesky"`` or ``"paper"``.
+        step_rule: ``"normalized"`` or ``"fixed"``.
+        lr_K, lr_Sigma: c₁, c₂ (normalized: fractions of the curvature-normalised step; fixed: η₁, η₂).
+        decay, decay_start: α and t₀ of the decay s_t = (t₀/(t₀+t))^α (decay = 0: constant).
+        averaging: q of the polynomial-decay average, or None to return the last iterate.
+        curvature_ema: weight β of each new M̂ in the moving average M̄.
+        probe_rollouts: P of the common-random-number cost test (default M // 4; 0 disables it).
+        max_increase: κ, the relative cost increase that counts as an explosion.
+        max_retries: halvings tried per iteration before the step is skipped.
+        K0, Sigma0: initial policy (default K = 0, Σ = 0.5·I); K0 must be admissible.
+        seed: seeds the environment, the perturbations and the probe (all derived from it).
+
+    Examples:
+        >>> from torch_lq import LQSystem
+        >>> trainer = SBRPGTrainer(LQSystem.paper(), budget=100_000, seed=0)
+        >>> while trainer.step() is not None:
+        ...     pass
+        >>> trainer.env_steps <= 100_000
+        True
+    """
+
+    def __init__(self, system: LQSystem, *, budget: int, rollouts: int = 100, horizon: int | None = None, radius=None,
+                 estimator: str = "two_point", pullback: str = "cholesky", step_rule: str = "normalized",
+                 lr_K: float = 0.5, lr_Sigma: float = 0.5, decay: float = 0.75, decay_start: int = 20,
+                 averaging: float | None = 2.0, curvature_ema: float = 0.1, probe_rollouts: int | None = None,
+                 max_increase: float = 0.25, max_retries: int = 10, control_variates: bool | None = None, K0=None,
+                 Sigma0=None, seed: int = 0) -> None:
+        if not isinstance(system, LQSystem):
+            raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
+        if step_rule not in STEP_RULES:
+            raise ValueError(f"step_rule must be one of {STEP_RULES}, got {step_rule!r}")
+        self.budget = int(_check_number("budget", budget))
+        self.rollouts = PerturbedRolloutCollector._positive_int("rollouts", rollouts)
+        self.horizon = default_horizon(system.gamma) if horizon is None else \
+            PerturbedRolloutCollector._positive_int("horizon", horizon)
+        self.step_rule = step_rule
+        self.lr_K, self.lr_Sigma = _check_number("lr_K", lr_K), _check_number("lr_Sigma", lr_Sigma)
+        self.decay, self.decay_start = _check_number("decay", decay), _check_number("decay_start", decay_start,
+                                                                                     allow_zero=False)
+        self.averaging = None if averaging is None else _check_number("averaging", averaging)
+        self.curvature_ema = _check_number("curvature_ema", curvature_ema, allow_zero=False)
+        if self.curvature_ema > 1:
+            raise ValueError(f"curvature_ema must lie in (0, 1], got {curvature_ema!r}")
+        self.max_increase = _check_number("max_increase", max_increase)
+        self.max_retries = int(_check_number("max_retries", max_retries))
+        probe = max(1, self.rollouts // 4) if probe_rollouts is None else probe_rollouts
+        if isinstance(probe, bool) or not isinstance(probe, int) or probe < 0:
+            raise ValueError(f"probe_rollouts must be a non-negative integer, got {probe_rollouts!r}")
+        self.system = system
+        self.policy = initial_policy(system, K0, Sigma0)
+        env = PerturbedRolloutCollector.make_env(system, rollouts=self.rollouts, estimator=estimator)
+        self.collector = PerturbedRolloutCollector(
+            env, self.policy, frames_per_batch=crn_blocks(estimator) * self.rollouts * self.horizon,
+            max_frames_per_traj=self.horizon, gamma=system.gamma, tau=system.tau, radius=radius, estimator=estimator)
+        probe_seed = self.collector.set_seed(seed)
+        self.probe_env = LQEnv(system, batch_size=(2 * probe,), seed=probe_seed, common_random_numbers=2) \
+            if probe else None
+        if control_variates is None:
+            control_variates = estimator == "two_point"
+        self.loss = SBRPGLoss(self.policy, gamma=system.gamma, tau=system.tau, pullback=pullback,
+                              control_variates=control_variates)
+        self.optimizer = PolicyOptimizer(self.policy, lr_K=self.lr_K, lr_Sigma=self.lr_Sigma)
+        self.iteration, self.probe_steps, self.scale, self.rejected = 0, 0, 1.0, 0
+        self.curvature: torch.Tensor | None = None
+        self.previous: tuple[torch.Tensor, torch.Tensor] | None = None     # (K, Σ) before the last step
+        self.K_avg, self.Sigma_avg = self.policy.K.detach().clone(), self.policy.Sigma.detach().clone()
+
+    # ------------------------------------------------------------------ accounting
+    @property
+    def probe_frames(self) -> int:
+        """Environment steps of one cost test (0 without a probe)."""
+        return 0 if self.probe_env is None else self.probe_env.batch_size[0] * self.horizon
+
+    @property
+    def env_steps(self) -> int:
+        """Environment steps so far: the collector's batches plus the cost tests."""
+        return self.collector.frames + self.probe_steps
+
+    def _fits(self, frames: int) -> bool:
+        return self.env_steps + frames <= self.budget
+
+    def averaged_parameters(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K̄, Σ̄): the iterate average (the last iterate when ``averaging`` is None)."""
+        if self.averaging is None:
+            return self.policy.K.detach().clone(), self.policy.Sigma.detach().clone()
+        return self.K_avg.clone(), self.Sigma_avg.clone()
+
+    # ------------------------------------------------------------------ one iteration
+    def step(self) -> dict | None:
+        """One SB-RPG iteration; returns its diagnostics, or None when the budget allows no more."""
+        if not self._fits(self.collector.frames_per_batch):
+            return None
+        K_old, L_old = self.policy.K.detach().clone(), self.policy.scale_tril.detach().clone()
+        self.optimizer.zero_grad()
+        try:
+            out = self.loss(self.collector.rollout())
+        except DivergedRolloutError:
+            if self.previous is not None:
+                self.policy.set_parameters(K=self.previous[0], Sigma=self.previous[1])
+            self.previous = None
+            self.scale /= 2
+            self.rejected += 1
+            return self._finish(dict(accepted=0.0), 0.0, 0.0)
+        out["loss_objective"].backward()
+        eta_K, eta_Sigma = self._step_sizes(out, L_old)
+        self.optimizer.lr_K, self.optimizer.lr_Sigma = eta_K, eta_Sigma
+        accepted = self._safeguarded_step(K_old, L_old)
+        metrics = {key: float(out[key]) for key in ("cost_estimate", "cost_stderr", "grad_norm_K", "grad_norm_Sigma")}
+        metrics["accepted"] = float(accepted)
+        return self._finish(metrics, eta_K * accepted, eta_Sigma * accepted)
+
+    def _finish(self, metrics: dict, eta_K: float, eta_Sigma: float) -> dict:
+        self.iteration += 1
+        if self.averaging is not None:
+            w = (self.averaging + 1) / (self.iteration + self.averaging)
+            self.K_avg.lerp_(self.policy.K.detach(), w)
+            self.Sigma_avg.lerp_(self.policy.Sigma.detach(), w)
+        self.collector.update_policy_weights_()
+        return dict(metrics, lr_K=eta_K, lr_Sigma=eta_Sigma, scale=self.scale, rejected_steps=float(self.rejected))
+
+    def _schedule(self) -> float:
+        return (self.decay_start / (self.decay_start + self.iteration)) ** self.decay
+
+    def _step_sizes(self, out, L: torch.Tensor) -> tuple[float, float]:
+        """(η₁, η₂) by the step rule, η₂ capped by the Σ trust region."""
+        s = self._schedule()
+        if self.step_rule == "fixed":
+            eta_K, eta_Sigma = self.lr_K * s, self.lr_Sigma * s
+        else:
+            M_hat = out["control_curvature"]
+            self.curvature = M_hat.clone() if self.curvature is None else \
+                self.curvature.lerp(M_hat, self.curvature_ema)
+            g, l, tau = self.system.gamma, self.horizon, self.system.tau
+            norm_K = float(torch.linalg.matrix_norm(self.curvature, ord=2))
+            norm_Sigma = max(float(torch.linalg.matrix_norm(L.mT @ self.curvature @ L, ord=2)), tau / 2)
+            eta_K = self.lr_K * s / norm_K if norm_K > 0 else 0.0
+            eta_Sigma = self.lr_Sigma * s * (1 - g) / ((1 - g ** l) * norm_Sigma) if norm_Sigma > 0 else 0.0
+        eig = torch.linalg.eigvalsh(L.mT @ out["grad_Sigma"] @ L)            # eigenvalues of Σ Ĝ
+        if float(eig[-1]) > 0:
+            eta_Sigma = min(eta_Sigma, 0.5 / float(eig[-1]))
+        if float(eig[0]) < 0:
+            eta_Sigma = min(eta_Sigma, 1.0 / -float(eig[0]))
+        return eta_K, eta_Sigma
+
+    def _safeguarded_step(self, K_old: torch.Tensor, L_old: torch.Tensor) -> bool:
+        """Propose, test, halve on rejection; True if a step was written (module docstring, *Safeguards*)."""
+        for _ in range(self.max_retries + 1):
+            candidate = self._candidate()
+            if candidate is not None:
+                K_new, Sigma_new, L_new = candidate
+                if self.probe_env is None or self._within_radius(K_old, L_old, K_new, L_new):
+                    accept = True
+                elif not self._fits(self.probe_frames):
+                    return False
+                else:
+                    accept = self._cost_test(K_old, L_old, K_new, L_new)
+                if accept:
+                    self.previous = (K_old, L_old @ L_old.mT)
+                    self.optimizer.write(K_new, Sigma_new, scale=self.scale)
+                    self.scale = min(1.0, 2 * self.scale)
+                    return True
+            self.scale /= 2
+            self.rejected += 1
+        return False
+
+    def _candidate(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """(K', Σ', chol Σ') of the optimizer's step at the current scale; None if not finite or Σ' ⊁ 0."""
+        try:
+            K_new, Sigma_new = self.optimizer.propose(self.scale)
+        except NonPositiveDefiniteError:
+            return None
+        L_new, info = torch.linalg.cholesky_ex(Sigma_new)
+        return None if int(info.max()) != 0 else (K_new, Sigma_new, L_new)
+
+    def _within_radius(self, K_old, L_old, K_new, L_new) -> bool:
+        """True if the step moves K by at most r₁ and L by at most r₂ (Frobenius): the batch itself has
+        just evaluated the cost at that distance in M random directions, so the step needs no test."""
+        r_K, r_L = self.collector.radius
+        return bool(torch.linalg.matrix_norm(K_new - K_old) <= r_K and torch.linalg.matrix_norm(L_new - L_old) <= r_L)
+
+    @torch.no_grad()
+    def _cost_test(self, K_old, L_old, K_new, L_new) -> bool:
+        """Mean cost increase of (K', L') over (K, L) on P common-random-number rollouts ≤ κ·mean|f̂|."""
+        P = self.probe_env.batch_size[0] // 2
+        K = torch.stack([K_old, K_new]).repeat_interleave(P, 0)
+        L = torch.stack([L_old, L_new]).repeat_interleave(P, 0)
+        cost = rollout_statistics(self.probe_env, K, L, horizon=self.horizon, gamma=self.system.gamma,
+                                  tau=self.system.tau)["discounted_cost"].sum(-1).view(2, P)
+        self.probe_steps += self.probe_frames
+        increase = float((cost[1] - cost[0]).mean())
+        return math.isfinite(increase) and increase <= self.max_increase * float(cost[0].abs().mean())
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> OrderedDict:
+        """Everything a resumed run needs: policy, optimizer, collector and the trainer's own state."""
+        trainer = dict(iteration=self.iteration, probe_steps=self.probe_steps, scale=self.scale,
+                       rejected=self.rejected, curvature=self.curvature, previous=self.previous,
+                       K_avg=self.K_avg.clone(),
+                       Sigma_avg=self.Sigma_avg.clone(),
+                       probe_rng=None if self.probe_env is None else self.probe_env.rng.get_state())
+        return OrderedDict(policy=self.policy.state_dict(), optimizer=self.optimizer.state_dict(),
+                           collector=self.collector.state_dict(), trainer=trainer)
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.collector.load_state_dict(state["collector"])
+        t = state["trainer"]
+        self.iteration, self.probe_steps, self.scale, self.rejected = (int(t["iteration"]), int(t["probe_steps"]),
+                                                                      float(t["scale"]), int(t["rejected"]))
+        self.curvature = None if t["curvature"] is None else t["curvature"].clone()
+        self.previous = None if t["previous"] is None else tuple(x.clone() for x in t["previous"])
+        self.K_avg, self.Sigma_avg = t["K_avg"].clone(), t["Sigma_avg"].clone()
+        if self.probe_env is not None:
+            self.probe_env.rng.set_state(t["probe_rng"])
+
+
+def train_sbrpg(system: LQSystem, *, budget: int = 1_000_000, rollouts: int = 100, horizon: int | None = None,
+                radius=None, estimator: str = "two_point", pullback: str = "cholesky", K0=None, Sigma0=None,
+                seed: int = 0, progress: bool = False, logger=None, optimum: exact.RiccatiSolution | None = None,
+                **settings) -> TrainResult:
+    """Train with SB-RPG until the environment-step ``budget`` allows no further iteration.
+
+    Args:
+        system: the LQ system.
+        budget: hard cap on environment steps (``--budget``).
+        rollouts, horizon, radius, estimator, pullback, K0, Sigma0, seed: see :class:`SBRPGTrainer`.
+        progress: show a tqdm bar over environment steps.
+        logger: a ``torchrl.record.loggers`` Logger (anything with ``log_scalar(name, value, step)``);
+            it receives each row and the loss diagnostics, with the environment steps as step.
+        optimum: the Riccati optimum for the rows (default ``exact.solve_riccati(system)``).
+        **settings: the other keyword arguments of :class:`SBRPGTrainer` (``step_rule``, ``lr_K``,
+            ``lr_Sigma``, ``decay``, ``decay_start``, ``averaging``, ``curvature_ema``,
+            ``probe_rollouts``, ``max_increase``, ``max_retries``); ``**PAPER_SETTINGS`` runs the
+            paper's own algorithm.
+
+    Returns:
+        A :class:`~torch_lq.training.TrainResult`: the averaged policy, one row per iteration (row 0
+        the initial policy; ``cost``/``rel_error`` are those of the averaged policy, the returned
+        one, and ``iterate_rel_error`` that of the current iterate), ``env_steps`` ≤ ``budget``.
+
+    Examples:
+        >>> from torch_lq import LQSystem
+        >>> result = train_sbrpg(LQSystem.paper(), budget=200_000, seed=0)
+        >>> result.relative_error < 1e-2, result.env_steps <= 200_000
+        (True, True)
+    """
+    start = time.perf_counter()
+    trainer = SBRPGTrainer(system, budget=budget, rollouts=rollouts, horizon=horizon, radius=radius,
+                           estimator=estimator, pullback=pullback, K0=K0, Sigma0=Sigma0, seed=seed, **settings)
+    optimum = exact.solve_riccati(system) if optimum is None else optimum
+    history = [_row(trainer, optimum)]
+    _log(logger, history[0], 0)
+    with tqdm.tqdm(total=trainer.budget, desc="sbrpg", unit="step", disable=not progress) as bar:
+        while (metrics := trainer.step()) is not None:
+            row = _row(trainer, optimum, metrics)
+            history.append(row)
+            _log(logger, {**row, **{f"loss/{key}": value for key, value in metrics.items()}}, row["env_steps"])
+            bar.update(row["env_steps"] - bar.n)
+            bar.set_postfix(rel_error=f"{row['rel_error']:.3e}")
+    K, Sigma = trainer.averaged_parameters()
+    return TrainResult(K=K, Sigma=Sigma, history=history, env_steps=trainer.env_steps,
+                       wall_s=time.perf_counter() - start, optimum=optimum)
+
+
+def _row(trainer: SBRPGTrainer, optimum: exact.RiccatiSolution, metrics: dict | None = None) -> dict:
+    """The history row of the averaged policy, plus the current iterate's relative error."""
+    metrics = metrics or {}
+    K, Sigma = trainer.averaged_parameters()
+    row = progress_row(trainer.system, optimum, K, Sigma, iteration=trainer.iteration, env_steps=trainer.env_steps,
+                       lr_K=metrics.get("lr_K", float("nan")), lr_Sigma=metrics.get("lr_Sigma", float("nan")))
+    with torch.no_grad():
+        f = float(exact.cost(trainer.system, trainer.policy.K, trainer.policy.Sigma))
+    row["iterate_rel_error"] = abs(f - optimum.cost) / abs(optimum.cost) if optimum.cost != 0 else math.inf
+    row["rejected_steps"] = metrics.get("rejected_steps", 0.0)
+    return row
+
+
+def _log(logger, metrics: dict, step: int) -> None:
+    if logger is None:
+        return
+    for key, value in metrics.items():
+        if key != "iteration":
+            logger.log_scalar(key, float(value), step=step)
