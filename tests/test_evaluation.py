@@ -182,7 +182,7 @@ class TestReadingActors:
 
     def test_squashed_actor_is_rejected(self, paper_system):
         K, _ = _policy_for(paper_system, 10)
-        with pytest.raises(ValueError, match="not linear"):
+        with pytest.raises(TypeError, match="TanhNormal"):
             linear_gaussian_parameters(_diagonal_actor(5 * K, 0.4, TanhNormal), paper_system)
 
     def test_mlp_actor_is_rejected(self, paper_system):

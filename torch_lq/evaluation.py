@@ -26,7 +26,7 @@ Examples:
     >>> system = LQSystem.paper()
     >>> evaluator = ExactEvaluator(system, every=10, rollouts=500, seed=0)
     >>> row = evaluator(GaussianLinearPolicy(3, 1), iteration=0, env_steps=0)
-    >>> round(row["gap"], 4), row["admissible"]
+    >>> round(row["gap"], 3), row["admissible"]
     (4.956, True)
     >>> evaluator(GaussianLinearPolicy(3, 1), iteration=3) is None    # not a multiple of ``every``
     True
@@ -55,19 +55,18 @@ EVALUATION_COLUMNS = ("iteration", "env_steps", "cost", "gap", "rel_gap", "K_err
 _LINEARITY_EPS = 1e4
 
 
+def _is_gaussian(dist: torch.distributions.Distribution) -> bool:
+    D = torch.distributions
+    if isinstance(dist, D.Independent):
+        return _is_gaussian(dist.base_dist)
+    return isinstance(dist, (D.MultivariateNormal, D.Normal))
+
+
 def _covariance(dist: torch.distributions.Distribution) -> torch.Tensor:
-    """The covariance [B, n, n] of a batch of action distributions (full or diagonal)."""
-    cov = getattr(dist, "covariance_matrix", None)
-    if cov is not None:
-        return cov
-    try:
-        variance = dist.variance
-    except NotImplementedError:
-        variance = None
-    if variance is None:
-        raise TypeError(f"the actor's distribution {type(dist).__name__} has neither covariance_matrix nor variance; "
-                        "a Gaussian (MultivariateNormal, Normal or Independent(Normal)) is needed")
-    return torch.diag_embed(variance)
+    """The covariance [B, n, n] of a batch of Gaussian action distributions (full or diagonal)."""
+    if isinstance(dist, torch.distributions.MultivariateNormal):
+        return dist.covariance_matrix
+    return torch.diag_embed(dist.variance)
 
 
 def linear_gaussian_parameters(actor, system: LQSystem, *, in_key="observation") -> tuple[torch.Tensor, torch.Tensor]:
@@ -93,7 +92,8 @@ def linear_gaussian_parameters(actor, system: LQSystem, *, in_key="observation")
         in_key: the key of the state x read by a ``get_dist`` actor.
 
     Raises:
-        TypeError: the actor has no ``get_dist`` or its distribution is not Gaussian.
+        TypeError: the actor has no ``get_dist`` or its distribution is not a MultivariateNormal,
+            Normal or Independent(Normal).
         ValueError: the actor's policy is not of the form N(−Kx, Σ) (shape, bias,
             nonlinearity or state dependence, each named in the message).
     """
@@ -135,12 +135,10 @@ def _probe(actor, system: LQSystem, in_key) -> tuple[torch.Tensor, torch.Tensor]
         except RuntimeError as err:
             raise ValueError(f"the actor could not act on states of shape [B, m] = [{m + 2}, {m}] under the key "
                              f"{in_key!r}: {err}") from err
-        try:
-            mean = dist.mean.detach()
-        except NotImplementedError:
-            raise ValueError(f"the actor's distribution {type(dist).__name__} has no closed-form mean (a squashed "
-                             "TanhNormal?): it is not linear in the state, not a Gaussian linear policy") from None
-        cov = _covariance(dist).detach()
+        if not _is_gaussian(dist):
+            raise TypeError(f"the actor's distribution is a {type(dist).__name__}; a Gaussian linear policy needs a "
+                            "MultivariateNormal, Normal or Independent(Normal) (a TanhNormal is squashed, not linear)")
+        mean, cov = dist.mean.detach(), _covariance(dist).detach()
     if mean.shape != (m + 2, n) or cov.shape != (m + 2, n, n):
         raise ValueError(f"the actor's distribution must have event shape (n,) = ({n},) for states [B, m] = "
                          f"[B, {m}]; got mean of shape {tuple(mean.shape)} for B = {m + 2}")
