@@ -1,15 +1,40 @@
-"""torch_lq: entropy-regularised LQ control with multiplicative noise, as TorchRL objects."""
+"""torch_lq: entropy-regularised LQ control with multiplicative noise, as TorchRL objects.
+
+The exact closed forms (:mod:`torch_lq.exact`) and :class:`LQSystem` need only torch; the TorchRL
+objects are imported on first use (PEP 562), so ``python -m torch_lq solve`` does not pay for
+importing torchrl.
+"""
+from importlib import import_module
+
 from torch_lq.system import LQSystem
-from torch_lq.policy import GaussianLinearPolicy
-from torch_lq.env import LQEnv
-from torch_lq.returns import discounted_cost, monte_carlo_cost
-from torch_lq.evaluation import ExactEvaluator, linear_gaussian_parameters
-from torch_lq.objectives import IPOLoss, RPGLoss
-from torch_lq.optim import NonPositiveDefiniteError, PolicyOptimizer
-from torch_lq.step_sizes import theoretical_step_sizes
 
 __version__ = "0.1.0"
-__all__ = ["LQSystem", "GaussianLinearPolicy", "LQEnv", "discounted_cost", "monte_carlo_cost",
-           "ExactEvaluator", "linear_gaussian_parameters",
-           "RPGLoss", "IPOLoss", "PolicyOptimizer", "NonPositiveDefiniteError", "theoretical_step_sizes",
-           "__version__"]
+
+#: public name -> the module that defines it
+_LAZY = {
+    "GaussianLinearPolicy": "torch_lq.policy",
+    "LQEnv": "torch_lq.env",
+    "discounted_cost": "torch_lq.returns",
+    "monte_carlo_cost": "torch_lq.returns",
+    "ExactEvaluator": "torch_lq.evaluation",
+    "linear_gaussian_parameters": "torch_lq.evaluation",
+    "RPGLoss": "torch_lq.objectives",
+    "IPOLoss": "torch_lq.objectives",
+    "PolicyOptimizer": "torch_lq.optim",
+    "NonPositiveDefiniteError": "torch_lq.optim",
+    "theoretical_step_sizes": "torch_lq.step_sizes",
+}
+
+__all__ = ["LQSystem", *_LAZY, "__version__"]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'torch_lq' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(__all__)
