@@ -259,7 +259,11 @@ def _cross_fitted(y: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch
     res = torch.empty_like(y)
     folds = (torch.arange(0, len(y), 2, device=y.device), torch.arange(1, len(y), 2, device=y.device))
     for fit, apply in (folds, folds[::-1]):
-        beta = torch.linalg.lstsq(z[fit], y[fit].unsqueeze(-1)).solution
-        res[apply] = y[apply] - (z[apply] @ beta).squeeze(-1)
+        # normal equations, not torch.linalg.lstsq: MKL's least squares is not bitwise reproducible
+        # (its result depends on the alignment of the buffers), which would break same-seed runs
+        gram = z[fit].mT @ z[fit]
+        ridge = 1e-12 * gram.diagonal().mean().clamp_min(torch.finfo(y.dtype).tiny)
+        beta = torch.linalg.solve(gram + ridge * torch.eye(len(gram), dtype=y.dtype, device=y.device), z[fit].mT @ y[fit])
+        res[apply] = y[apply] - z[apply] @ beta
     ratio = (res * res).sum() / (y * y).sum().clamp_min(torch.finfo(y.dtype).tiny)
     return (res, ratio) if ratio < 1 else (y, one)
