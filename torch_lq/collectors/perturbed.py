@@ -64,6 +64,11 @@ _WORKER_OPTIONS = frozenset({
 _PER_STEP_KEYS = ("discounted_cost", "discounted_state_moment", "discounted_noise_state", "discounted_noise_moment")
 
 
+#: ``common_random_numbers`` of the environment each estimator needs: all four rollouts of an index i
+#: share their noise for ``two_point``; the paper's ``one_point`` uses independent noise.
+_SHARED_NOISE = {"two_point": 4, "one_point": 1}
+
+
 def crn_blocks(estimator: str) -> int:
     """Number of rollout blocks per perturbation index i: 4 for ``two_point``, 2 for ``one_point``."""
     if estimator not in ESTIMATORS:
@@ -252,9 +257,8 @@ class PerturbedRolloutCollector(BaseCollector):
     @staticmethod
     def make_env(system, *, rollouts: int, estimator: str = "two_point", seed: int | None = 0, **env_kwargs) -> LQEnv:
         """The :class:`~torch_lq.env.LQEnv` this collector needs for M = ``rollouts`` perturbations."""
-        blocks = crn_blocks(estimator)
-        crn = 4 if estimator == "two_point" else 1
-        return LQEnv(system, batch_size=(blocks * int(rollouts),), seed=seed, common_random_numbers=crn, **env_kwargs)
+        return LQEnv(system, batch_size=(crn_blocks(estimator) * int(rollouts),), seed=seed,
+                     common_random_numbers=_SHARED_NOISE[estimator], **env_kwargs)
 
     @staticmethod
     def _check_worker_options(options: dict) -> None:
@@ -296,7 +300,7 @@ class PerturbedRolloutCollector(BaseCollector):
     def _check_layout(self, frames_per_batch) -> int:
         """M from the env's batch, checking it against the estimator's layout and ``frames_per_batch``."""
         bs, crn = tuple(self.env.batch_size), self.env.common_random_numbers
-        need_crn = 4 if self.estimator == "two_point" else 1
+        need_crn = _SHARED_NOISE[self.estimator]
         if len(bs) != 1 or bs[0] % self.blocks or crn != need_crn:
             raise ValueError(f"the {self.estimator} estimator needs an LQEnv with batch_size=({self.blocks}·M,) and "
                              f"common_random_numbers={need_crn}, got batch_size={bs}, common_random_numbers={crn}; "
