@@ -52,17 +52,16 @@ class Args:
     sbrpg_budget: int = 4_000_000
     """environment steps per SB-RPG run (a hard cap)"""
     device: str = "cpu"
-    """torch device for the SB-RPG rollouts"""
-    threads: int = 2
-    """torch.set_num_threads"""
+    """torch device of the SB-RPG rollouts (the system is moved there)"""
+    threads: int = 1
+    """torch.set_num_threads (1: the problem is small, and a second thread mostly adds contention)"""
     quick: bool = False
-    """seconds-long smoke run: 2 seeds, small budgets (used by the tests)"""
+    """smoke run (used by the tests): 2 seeds, 2·10⁵ SB-RPG steps"""
 
     def effective(self) -> "Args":
         if not self.quick:
             return self
-        return dataclasses.replace(self, seeds=min(self.seeds, 2), rpg_iterations=60, ipo_iterations=6,
-                                   sbrpg_budget=200_000)
+        return dataclasses.replace(self, seeds=min(self.seeds, 2), sbrpg_budget=200_000)
 
 
 def parse_args(argv=None) -> Args:
@@ -91,15 +90,15 @@ def parse_args(argv=None) -> Args:
 def _methods(args: Args) -> dict[str, tuple[bool, Callable[[LQSystem, int], TrainResult]]]:
     """name -> (stochastic?, run(system, seed))."""
     from torch_lq.train_rpg import train_ipo, train_rpg
-    from torch_lq.train_sbrpg import paper_settings, train_sbrpg
+    from torch_lq.train_sbrpg import PAPER_SETTINGS, train_sbrpg
 
     return {
         "RPG (exact gradient)": (False, lambda s, seed: train_rpg(s, iterations=args.rpg_iterations)),
         "IPO (policy iteration)": (False, lambda s, seed: train_ipo(s, iterations=args.ipo_iterations)),
         "SB-RPG, paper (one-point, ½L⁻¹ĝ)": (True, lambda s, seed: train_sbrpg(
-            s, budget=args.sbrpg_budget, seed=seed, device=args.device, **paper_settings())),
+            s.to(args.device), budget=args.sbrpg_budget, seed=seed, **PAPER_SETTINGS)),
         "SB-RPG, torch_lq default (two-point CRN, Cholesky)": (True, lambda s, seed: train_sbrpg(
-            s, budget=args.sbrpg_budget, seed=seed, device=args.device)),
+            s.to(args.device), budget=args.sbrpg_budget, seed=seed)),
     }
 
 
@@ -143,13 +142,13 @@ def summarise(args: Args, results: dict[str, list[TrainResult]], optimum: exact.
             env_steps=max(r["env_steps"] for r in finals),
             wall_s=wall[name],
         )
-    return dict(system="LQSystem.paper()", optimal_cost=optimum.cost, settings=dataclasses.asdict(args),
+    return dict(system="LQSystem.paper()", optimal_cost=optimum.cost, optimal_method=optimum.method, settings=dataclasses.asdict(args),
                 methods=methods, versions=dict(torch_lq=torch_lq.__version__, torch=torch.__version__,
                                                python=platform.python_version()))
 
 
 def summary_markdown(summary: dict) -> str:
-    lines = [f"f* = {summary['optimal_cost']:.12g} (Riccati, policy iteration)", "",
+    lines = [f"f* = {summary['optimal_cost']:.12g} (Riccati equation, {summary['optimal_method']})", "",
              "| method | seeds | final rel. error (median) | final abs. error | ‖K−K*‖²_F | ‖Σ−Σ*‖²_F "
              "| iterations | env steps | wall s |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -160,6 +159,10 @@ def summary_markdown(summary: dict) -> str:
                      f"{m['wall_s']:.1f} |")
     lines += ["", "The paper reports about 5 % relative error for SB-RPG (its figure 1)."]
     return "\n".join(lines) + "\n"
+
+
+#: Errors below this are drawn at it (the float64 rounding level of f* ≈ 1).
+PLOT_FLOOR = 1e-17
 
 
 def _band(runs: list[TrainResult], key: str, x_key: str):
@@ -176,7 +179,7 @@ def _band(runs: list[TrainResult], key: str, x_key: str):
             vals = np.array([row[key] for row in r.history])
             ys.append(vals[np.clip(np.searchsorted(xs, x, side="right") - 1, 0, len(xs) - 1)])
         ys = np.array(ys)
-    ys = np.maximum(ys, 1e-300)  # log axes
+    ys = np.maximum(ys, PLOT_FLOOR)  # exact zeros (IPO reaches f* to the last bit) on a log axis
     return x, np.quantile(ys, 0.25, axis=0), np.median(ys, axis=0), np.quantile(ys, 0.75, axis=0)
 
 
@@ -190,13 +193,14 @@ def plot(path: Path, results: dict[str, list[TrainResult]], panels: list[tuple[s
     for col, (key, label) in enumerate(panels):
         for row, x_key in enumerate(("iteration", "env_steps")):
             ax = axes[row][col]
-            for name, runs in results.items():
+            for index, (name, runs) in enumerate(results.items()):
                 if x_key == "env_steps" and runs[0].env_steps == 0:
                     continue  # model-based: no environment steps
                 x, lo, mid, hi = _band(runs, key, x_key)
-                (line,) = ax.plot(x, mid, label=name)
+                color = f"C{index}"
+                ax.plot(x, mid, color=color, label=name)
                 if len(runs) > 1:
-                    ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.25, linewidth=0)
+                    ax.fill_between(x, lo, hi, color=color, alpha=0.25, linewidth=0)
             ax.set_yscale("log")
             if x_key == "env_steps":
                 ax.set_xscale("log")
@@ -204,7 +208,9 @@ def plot(path: Path, results: dict[str, list[TrainResult]], panels: list[tuple[s
             ax.set_ylabel(label)
             ax.grid(True, which="both", alpha=0.3)
     axes[0][0].legend(fontsize=8)
-    fig.suptitle(title + " — median and inter-quartile band over seeds")
+    axes[1][0].text(0.02, 0.02, "model-based methods (RPG, IPO) take no environment steps", fontsize=8,
+                    transform=axes[1][0].transAxes)
+    fig.suptitle(title + f" — median and inter-quartile band over seeds (floor {PLOT_FLOOR:g})")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
