@@ -23,6 +23,9 @@ _LAZY = {
     "PolicyOptimizer": "torch_lq.optim",
     "NonPositiveDefiniteError": "torch_lq.optim",
     "theoretical_step_sizes": "torch_lq.step_sizes",
+    "PerturbedRolloutCollector": "torch_lq.collectors",
+    "SBRPGLoss": "torch_lq.objectives.sbrpg",
+    "train_sbrpg": "torch_lq.train_sbrpg",
 }
 
 __all__ = ["LQSystem", *_LAZY, "__version__"]
