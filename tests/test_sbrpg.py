@@ -166,6 +166,20 @@ class TestTrainer:
         assert steps[0] == 0 and steps == sorted(steps) and steps[-1] == result.env_steps
         assert result.history[0]["iteration"] == 0 and len(result.history) == result.history[-1]["iteration"] + 1
 
+    def test_logger_and_progress_bar(self, paper_system):
+        class Recorder:
+            def __init__(self):
+                self.calls = []
+
+            def log_scalar(self, name, value, step):
+                self.calls.append((name, value, step))
+
+        logger = Recorder()
+        result = train_sbrpg(paper_system, budget=30_000, seed=0, logger=logger, progress=True)
+        names = {name for name, _, _ in logger.calls}
+        assert {"rel_error", "env_steps", "loss/cost_estimate", "loss/grad_norm_K", "wall_s"} <= names
+        assert max(step for _, _, step in logger.calls) == result.env_steps
+
     def test_default_horizon(self):
         assert default_horizon(0.5) == 12 and default_horizon(0.9) == 79
 

@@ -59,7 +59,7 @@ from torch_lq.env import LQEnv
 from torch_lq.objectives.sbrpg import DivergedRolloutError, SBRPGLoss
 from torch_lq.optim import NonPositiveDefiniteError, PolicyOptimizer
 from torch_lq.system import LQSystem
-from torch_lq.train_rpg import initial_policy
+from torch_lq.train_rpg import _log, initial_policy        # the trainers' shared start and logging
 from torch_lq.training import TrainResult, progress_row
 
 __all__ = ["SBRPGTrainer", "train_sbrpg", "default_horizon", "STEP_RULES", "DEFAULTS", "PAPER_SETTINGS",
@@ -398,11 +398,3 @@ def _row(trainer: SBRPGTrainer, optimum: exact.RiccatiSolution, metrics: dict | 
     row["rejected_steps"] = metrics.get("rejected_steps", 0.0)
     row["wall_s"] = time.perf_counter() - start
     return row
-
-
-def _log(logger, metrics: dict, step: int) -> None:
-    if logger is None:
-        return
-    for key, value in metrics.items():
-        if key != "iteration":
-            logger.log_scalar(key, float(value), step=step)
