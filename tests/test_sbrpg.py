@@ -217,7 +217,8 @@ class TestTrainer:
         trainer = SBRPGTrainer(random_system, budget=10 ** 7, rollouts=50, horizon=40, step_rule="fixed",
                                lr_K=50.0, lr_Sigma=0.1, decay=0.0, seed=0)
         info = trainer.step()
-        assert info["rejected_steps"] >= 1 and trainer.scale < 1 and trainer.probe_steps > 0
+        assert info["rejected_steps"] >= 1 and trainer.probe_steps > 0
+        assert info["lr_K"] == pytest.approx(50.0 * 0.5 ** info["rejected_steps"])      # the step taken, halved
         K = trainer.policy.K.detach()
         assert torch.isfinite(K).all() and not torch.equal(K, torch.zeros_like(K))
         assert float(exact.spectral_radius(random_system, K)) < 1           # (reporting only: the step is safe)
