@@ -44,7 +44,7 @@ ESTIMATORS = ("two_point", "one_point")
 
 #: Default smoothing radius r₁ = r₂ of each estimator.  With common random numbers the two-point
 #: estimate's variance does not grow as r shrinks, so r only sets the smoothing bias (a relative
-#: cost error of ~1e-6 at r = 0.02 on the paper's system); the one-point estimate's variance grows
+#: cost error below 1e-6 at r = 0.02 on the paper's system); the one-point estimate's variance grows
 #: like (d f / r)², so it needs a larger r, paid for in bias.
 DEFAULT_RADIUS = {"two_point": 0.02, "one_point": 0.1}
 
