@@ -125,3 +125,21 @@ class TestSimulate:
     def test_zero_rollouts_rejected(self, policy_file):
         path = policy_file([[0.1], [0.2], [0.3]], torch.eye(3).tolist())
         assert_usage_error(run_cli("simulate", "paper", "--policy", path, "--rollouts", "0"), "--rollouts")
+
+
+class TestTrainSBRPG:
+    def test_budget_is_a_hard_cap_and_default_converges(self, tmp_path):
+        out = run_json("train", "paper", "--algo", "sbrpg", "--budget", "200000", "--seed", "1", "--out", str(tmp_path))
+        assert {"K", "Sigma", "cost", "optimal_cost", "relative_error", "iterations", "wall_s", "env_steps"} <= set(out)
+        assert 0 < out["env_steps"] <= 200_000
+        assert out["relative_error"] < 1e-2
+        rows = (tmp_path / "sbrpg_curve.csv").read_text().splitlines()
+        assert int(rows[-1].split(",")[1]) == out["env_steps"]
+
+    def test_paper_settings_are_worse_at_equal_budget(self):
+        ours = run_json("train", "paper", "--algo", "sbrpg", "--budget", "100000")
+        paper = run_json("train", "paper", "--algo", "sbrpg", "--budget", "100000", "--paper-settings")
+        assert paper["env_steps"] <= 100_000 and ours["relative_error"] < paper["relative_error"]
+
+    def test_bad_estimator(self):
+        assert_usage_error(run_cli("train", "paper", "--algo", "sbrpg", "--estimator", "three_point"), "--estimator")

@@ -24,8 +24,7 @@ _LAZY = {
     "NonPositiveDefiniteError": "torch_lq.optim",
     "theoretical_step_sizes": "torch_lq.step_sizes",
     "PerturbedRolloutCollector": "torch_lq.collectors",
-    "SBRPGLoss": "torch_lq.objectives.sbrpg",
-    "train_sbrpg": "torch_lq.train_sbrpg",
+    "SBRPGLoss": "torch_lq.objectives",
 }
 
 __all__ = ["LQSystem", *_LAZY, "__version__"]

@@ -149,12 +149,14 @@ def _cmd_train(args: argparse.Namespace) -> dict:
 
         result = train_ipo(system, iterations=args.iterations or 10, K0=K0, Sigma0=Sigma0, progress=not args.json)
     else:
-        from torch_lq.train_sbrpg import train_sbrpg
+        from torch_lq.train_sbrpg import PAPER_SETTINGS, train_sbrpg
 
-        options = {k: v for k, v in dict(rollouts=args.rollouts, horizon=args.horizon, radius=args.radius,
-                                         lr_K=args.lr_K, lr_Sigma=args.lr_Sigma).items() if v is not None}
-        result = train_sbrpg(system, budget=args.budget, estimator=args.estimator, pullback=args.pullback,
-                             K0=K0, Sigma0=Sigma0, seed=args.seed, progress=not args.json, **options)
+        options = dict(PAPER_SETTINGS) if args.paper_settings else {}
+        options.update({k: v for k, v in dict(rollouts=args.rollouts, horizon=args.horizon, radius=args.radius,
+                                              lr_K=args.lr_K, lr_Sigma=args.lr_Sigma, estimator=args.estimator,
+                                              pullback=args.pullback).items() if v is not None})
+        result = train_sbrpg(system, budget=args.budget, K0=K0, Sigma0=Sigma0, seed=args.seed,
+                             progress=not args.json, **options)
     wall = time.perf_counter() - start
     if args.out:
         _write_curve(Path(args.out) / f"{args.algo}_curve.csv", result.history)
@@ -225,8 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = command("train", "train a Gaussian linear policy with RPG, IPO or SB-RPG", _cmd_train)
     p.add_argument("--algo", required=True, choices=["rpg", "ipo", "sbrpg"])
     p.add_argument("--iterations", type=_positive_int, help="iterations (rpg: 250, ipo: 10)")
-    p.add_argument("--lr-K", dest="lr_K", type=_positive_float, help="η₁ (rpg default 0.5)")
-    p.add_argument("--lr-Sigma", dest="lr_Sigma", type=_positive_float, help="η₂ (rpg default 0.5)")
+    p.add_argument("--lr-K", dest="lr_K", type=_positive_float,
+                   help="η₁ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised step, default 0.5)")
+    p.add_argument("--lr-Sigma", dest="lr_Sigma", type=_positive_float,
+                   help="η₂ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised step, default 0.5)")
     p.add_argument("--init", metavar="POLICY", help="initial policy file (default K = 0, Σ = 0.5·I)")
     p.add_argument("--line-search", action="store_true", help="rpg: Armijo backtracking on the exact cost")
     p.add_argument("--seed", type=int, default=0)
@@ -234,8 +238,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rollouts", type=_positive_int, help="sbrpg: perturbations M per iteration")
     p.add_argument("--horizon", type=_positive_int, help="sbrpg: rollout length l")
     p.add_argument("--radius", type=_positive_float, help="sbrpg: smoothing radius r (r₁ = r₂)")
-    p.add_argument("--estimator", default="two_point", choices=["one_point", "two_point"])
-    p.add_argument("--pullback", default="cholesky", choices=["cholesky", "paper"])
+    p.add_argument("--estimator", choices=["one_point", "two_point"], help="sbrpg: default two_point")
+    p.add_argument("--pullback", choices=["cholesky", "paper"], help="sbrpg: Σ pull-back, default cholesky")
+    p.add_argument("--paper-settings", action="store_true",
+                   help="sbrpg: the paper's algorithm (one-point, ½L⁻¹ĝ pull-back, fixed η = 0.01, no averaging)")
     p.add_argument("--budget", type=_positive_int, default=1_000_000, help="sbrpg: hard cap on environment steps")
     return parser
 

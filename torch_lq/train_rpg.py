@@ -25,7 +25,7 @@ from torch_lq.objectives import IPOLoss, RPGLoss
 from torch_lq.optim import NonPositiveDefiniteError, PolicyOptimizer
 from torch_lq.policy import GaussianLinearPolicy
 from torch_lq.system import LQSystem
-from torch_lq.training import TrainResult, progress_row
+from torch_lq.training import TrainResult, log_metrics, progress_row
 
 __all__ = ["train_rpg", "train_ipo", "initial_policy"]
 
@@ -166,7 +166,7 @@ def _train(system: LQSystem, policy: GaussianLinearPolicy, optimum: exact.Riccat
         raise ValueError(f"iterations must be a non-negative integer, got {iterations!r}")
     start = time.perf_counter()
     history = [_row(system, optimum, policy, 0)]
-    _log(logger, history[0], 0)
+    log_metrics(logger, history[0], 0)
     with tqdm.tqdm(total=iterations, desc=name, disable=not progress) as bar:
         for iteration in range(1, iterations + 1):
             metrics, lr_K, lr_Sigma = update(iteration)
@@ -174,7 +174,7 @@ def _train(system: LQSystem, policy: GaussianLinearPolicy, optimum: exact.Riccat
             if not math.isfinite(row["cost"]):
                 raise exact.UnstableGainError(f"iteration {iteration}: {diverged}")
             history.append(row)
-            _log(logger, {**row, **{f"loss/{key}": value for key, value in metrics.items()}}, iteration)
+            log_metrics(logger, {**row, **{f"loss/{key}": value for key, value in metrics.items()}}, iteration)
             bar.update(1)
             bar.set_postfix(rel_error=f"{row['rel_error']:.3e}")
     return TrainResult(K=policy.K.detach().clone(), Sigma=policy.Sigma.detach().clone(), history=history,
@@ -185,11 +185,3 @@ def _row(system: LQSystem, optimum: exact.RiccatiSolution, policy: GaussianLinea
          **lrs: float) -> dict:
     with torch.no_grad():
         return progress_row(system, optimum, policy.K, policy.Sigma, iteration=iteration, **lrs)
-
-
-def _log(logger, metrics: dict, step: int) -> None:
-    if logger is None:
-        return
-    for key, value in metrics.items():
-        if key != "iteration":
-            logger.log_scalar(key, float(value), step=step)

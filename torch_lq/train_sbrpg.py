@@ -59,8 +59,8 @@ from torch_lq.env import LQEnv
 from torch_lq.objectives.sbrpg import DivergedRolloutError, SBRPGLoss
 from torch_lq.optim import NonPositiveDefiniteError, PolicyOptimizer
 from torch_lq.system import LQSystem
-from torch_lq.train_rpg import _log, initial_policy        # the trainers' shared start and logging
-from torch_lq.training import TrainResult, progress_row
+from torch_lq.train_rpg import initial_policy                # the trainers' shared start
+from torch_lq.training import TrainResult, log_metrics, progress_row
 
 __all__ = ["SBRPGTrainer", "train_sbrpg", "default_horizon", "STEP_RULES", "DEFAULTS", "PAPER_SETTINGS",
            "HORIZON_TOLERANCE"]
@@ -371,12 +371,12 @@ def train_sbrpg(system: LQSystem, *, budget: int = 1_000_000, rollouts: int = 10
                            estimator=estimator, pullback=pullback, K0=K0, Sigma0=Sigma0, seed=seed, **settings)
     optimum = exact.solve_riccati(system) if optimum is None else optimum
     history = [_row(trainer, optimum, start=start)]
-    _log(logger, history[0], 0)
+    log_metrics(logger, history[0], 0)
     with tqdm.tqdm(total=trainer.budget, desc="sbrpg", unit="step", disable=not progress) as bar:
         while (metrics := trainer.step()) is not None:
             row = _row(trainer, optimum, metrics, start=start)
             history.append(row)
-            _log(logger, {**row, **{f"loss/{key}": value for key, value in metrics.items()}}, row["env_steps"])
+            log_metrics(logger, {**row, **{f"loss/{key}": value for key, value in metrics.items()}}, row["env_steps"])
             bar.update(row["env_steps"] - bar.n)
             bar.set_postfix(rel_error=f"{row['rel_error']:.3e}")
     K, Sigma = trainer.averaged_parameters()

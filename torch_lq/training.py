@@ -8,7 +8,7 @@ import torch
 from torch_lq import exact
 from torch_lq.system import LQSystem
 
-__all__ = ["TrainResult", "progress_row", "HISTORY_COLUMNS"]
+__all__ = ["TrainResult", "progress_row", "log_metrics", "HISTORY_COLUMNS"]
 
 #: The columns of every history row (and of the CSV files written from it).
 HISTORY_COLUMNS = ("iteration", "env_steps", "cost", "abs_error", "rel_error", "K_error", "Sigma_error",
@@ -50,3 +50,12 @@ def progress_row(system: LQSystem, optimum: exact.RiccatiSolution, K: torch.Tens
                     rel_error=gap / abs(optimum.cost) if optimum.cost != 0 else float("inf"),
                     K_error=float(((K - optimum.K) ** 2).sum()), Sigma_error=float(((Sigma - optimum.Sigma) ** 2).sum()),
                     lr_K=float(lr_K), lr_Sigma=float(lr_Sigma))
+
+
+def log_metrics(logger, metrics: dict, step: int) -> None:
+    """Send every metric but ``iteration`` to a ``torchrl.record.loggers`` logger (None: do nothing)."""
+    if logger is None:
+        return
+    for key, value in metrics.items():
+        if key != "iteration":
+            logger.log_scalar(key, float(value), step=step)
