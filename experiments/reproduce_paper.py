@@ -16,7 +16,6 @@ Median and inter-quartile band over seeds.  Same arguments, same ``curves.csv``.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -33,6 +32,7 @@ import tqdm
 
 import torch_lq
 from torch_lq import exact
+from torch_lq.dataclass_cli import parse_dataclass_args
 from torch_lq.system import LQSystem
 from torch_lq.training import HISTORY_COLUMNS, TrainResult
 
@@ -65,25 +65,8 @@ class Args:
 
 
 def parse_args(argv=None) -> Args:
-    """CleanRL-style: one flag per dataclass field, its docstring as the help."""
-    import ast
-    import inspect
-
-    doc = {}
-    tree = ast.parse(inspect.getsource(Args))
-    body = tree.body[0].body
-    for node, nxt in zip(body, body[1:]):
-        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
-            doc[node.target.id] = nxt.value.value
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action="store_true", help=doc.get(f.name))
-        else:
-            parser.add_argument(flag, type=type(f.default), default=f.default,
-                                help=f"{doc.get(f.name)} (default: {f.default})")
-    return Args(**vars(parser.parse_args(argv)))
+    """CleanRL-style: one flag per field of :class:`Args`, its docstring as the help."""
+    return parse_dataclass_args(Args, argv, description=__doc__.splitlines()[0])
 
 
 # ------------------------------------------------------------------------------------------ the methods

@@ -53,7 +53,6 @@ putting −τ log π(u_t|x_t) into the reward, with less variance).
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import math
@@ -77,6 +76,7 @@ from torch_lq import exact
 from torch_lq.env import LQEnv
 from torch_lq.evaluation import EVALUATION_COLUMNS, ExactEvaluator
 from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.dataclass_cli import parse_dataclass_args
 from torch_lq.system import LQSystem
 from torch_lq.train_sbrpg import train_sbrpg
 
@@ -134,24 +134,8 @@ class Args:
 
 
 def parse_args(argv=None) -> Args:
-    """CleanRL-style: one flag per dataclass field, its docstring as the help."""
-    import ast
-    import inspect
-
-    doc = {}
-    body = ast.parse(inspect.getsource(Args)).body[0].body
-    for node, nxt in zip(body, body[1:]):
-        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
-            doc[node.target.id] = nxt.value.value
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action="store_true", help=doc.get(f.name))
-        else:
-            parser.add_argument(flag, type=type(f.default), default=f.default,
-                                help=f"{doc.get(f.name)} (default: {f.default})")
-    return Args(**vars(parser.parse_args(argv)))
+    """CleanRL-style: one flag per field of :class:`Args`, its docstring as the help."""
+    return parse_dataclass_args(Args, argv, description=__doc__.splitlines()[0])
 
 
 # ------------------------------------------------------------------------------------------ the agents
