@@ -611,3 +611,17 @@ class TestInputs:
     def test_convergence_error(self, noisy):
         with pytest.raises(ConvergenceError, match="did not converge in 2 iterations"):
             exact.solve_riccati(noisy, method="value_iteration", max_iter=2)
+
+
+def test_evaluate_policy_agrees_with_the_separate_closed_forms(random_system):
+    """One-solve evaluation = the individual functions (each solves its own equations)."""
+    K = 0.1 * torch.ones(2, 3, dtype=torch.float64)
+    Sigma = torch.tensor([[0.4, 0.1], [0.1, 0.3]], dtype=torch.float64)
+    ev = exact.evaluate_policy(random_system, K, Sigma)
+    for got, want in [(ev.P, exact.value_matrix(random_system, K)), (ev.S, exact.state_covariance(random_system, K, Sigma)),
+                      (ev.cost, exact.cost(random_system, K, Sigma)), (ev.grad_K, exact.gradient_K(random_system, K, Sigma)),
+                      (ev.grad_Sigma, exact.gradient_Sigma(random_system, K, Sigma)),
+                      (2 * ev.E, exact.natural_gradients(random_system, K, Sigma)[0])]:
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
+    with pytest.raises(exact.UnstableGainError, match="not admissible"):
+        exact.evaluate_policy(random_system, 100 * K, Sigma)

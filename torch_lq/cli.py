@@ -120,9 +120,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> dict:
     rho = float(exact.spectral_radius(system, K))
     if rho >= 1:
         return dict(stable=False, spectral_radius=rho, cost=None, P=None, S=None, grad_K=None, grad_Sigma=None)
-    return dict(stable=True, spectral_radius=rho, cost=float(exact.cost(system, K, Sigma)),
-                P=exact.value_matrix(system, K), S=exact.state_covariance(system, K, Sigma),
-                grad_K=exact.gradient_K(system, K, Sigma), grad_Sigma=exact.gradient_Sigma(system, K, Sigma))
+    ev = exact.evaluate_policy(system, K, Sigma)
+    return dict(stable=True, spectral_radius=rho, cost=float(ev.cost), P=ev.P, S=ev.S, grad_K=ev.grad_K,
+                grad_Sigma=ev.grad_Sigma)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> dict:

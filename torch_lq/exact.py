@@ -34,7 +34,7 @@ __all__ = [
     "closed_loop_factors", "closed_loop_operator", "closed_loop_adjoint", "operator_radius",
     "spectral_radius", "is_admissible",
     "value_matrix", "control_curvature", "noise_injection", "state_covariance", "entropy_cost",
-    "q_value", "cost", "gradient_K", "gradient_Sigma", "natural_gradients",
+    "q_value", "cost", "gradient_K", "gradient_Sigma", "natural_gradients", "PolicyEvaluation", "evaluate_policy",
     "truncated_cost", "truncated_state_covariance", "riccati_map", "riccati_residual", "optimal_gain",
     "solve_riccati",
 ]
@@ -494,6 +494,43 @@ def natural_gradients(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor) ->
     P = value_matrix(system, K)
     M = control_curvature(system, P)
     return 2 * _advantage_gain(system, K, P, M), Sigma @ _sigma_gradient(system, Sigma, M) @ Sigma
+
+
+@dataclass(frozen=True)
+class PolicyEvaluation:
+    """Every closed form of DESIGN.md §2 at one policy (K, Σ), from one solve of each equation.
+
+    ``P`` = P_K, ``M`` = M_K, ``S`` = S_{K,Σ}, ``E`` = E_K = M_K K − γBᵀP_K A, ``cost`` = f(K, Σ),
+    ``grad_K`` = 2E_K S (∇_K f) and ``grad_Sigma`` = (M_K − (τ/2)Σ⁻¹)/(1 − γ) (∇_Σ f, symmetrised).
+    """
+
+    P: torch.Tensor
+    M: torch.Tensor
+    S: torch.Tensor
+    E: torch.Tensor
+    cost: torch.Tensor
+    grad_K: torch.Tensor
+    grad_Sigma: torch.Tensor
+
+
+def evaluate_policy(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor) -> PolicyEvaluation:
+    """All of :class:`PolicyEvaluation` with one admissibility check, one Lyapunov solve for P_K
+    and one for S_{K,Σ} (calling :func:`cost`, :func:`gradient_K` and :func:`gradient_Sigma`
+    separately solves for P_K three times).  Batched over the leading dimensions of K and Σ.
+
+    Raises:
+        UnstableGainError: K is not admissible.
+    """
+    K, Sigma = _gain(system, K), _covariance(system, Sigma)
+    F = _scaled_factors(system, K)
+    _require_admissible(F)
+    P = _value(system, K, F)
+    M = control_curvature(system, P)
+    S = _covariance_solve(system, Sigma, F)
+    E = _advantage_gain(system, K, P, M)
+    grad_Sigma = _sigma_gradient(system, Sigma, M)
+    return PolicyEvaluation(P=P, M=M, S=S, E=E, cost=_trace(P @ system.X0) + _q(system, Sigma, P, M),
+                            grad_K=2 * E @ S, grad_Sigma=(grad_Sigma + grad_Sigma.mT) / 2)
 
 
 # ---------------------------------------------------------------------------------------------

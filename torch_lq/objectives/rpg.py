@@ -137,15 +137,9 @@ class RPGLoss(ModelBasedLoss):
             L = GaussianLinearPolicy.raw_to_cholesky(L_raw.detach())
             Sigma = L @ L.mT
             rho = exact.spectral_radius(system, K)
-            P = exact.value_matrix(system, K)                     # raises UnstableGainError
-            M = exact.control_curvature(system, P)
-            S = exact.state_covariance(system, K, Sigma)
-            f = _trace(P @ system.X0) + exact.q_value(system, K, Sigma, P)
-            E = M @ K - system.gamma * system.B.mT @ P @ system.A
-            grad_K = 2 * E @ S                                    # ∇_K f
-            direction_K = 2 * E if self.preconditioned else grad_K  # what K.grad receives
-            G = M - 0.5 * system.tau * torch.linalg.inv(Sigma) if system.tau > 0 else M
-            G = (G + G.mT) / (2 * (1 - system.gamma))             # ∇_Σ f = (M − (τ/2)Σ⁻¹)/(1 − γ)
+            ev = exact.evaluate_policy(system, K, Sigma)          # raises UnstableGainError
+            f, grad_K, G = ev.cost, ev.grad_K, ev.grad_Sigma      # f, ∇_K f = 2E_K S, ∇_Σ f
+            direction_K = 2 * ev.E if self.preconditioned else grad_K  # what K.grad receives
         Sigma_theta = self.actor_network.raw_to_cholesky(L_raw)
         Sigma_theta = Sigma_theta @ Sigma_theta.mT
         surrogate = (direction_K * K_param).sum() + (G * Sigma_theta).sum()
@@ -161,6 +155,3 @@ class RPGLoss(ModelBasedLoss):
         )
         return self._add_gap(out, f)
 
-
-def _trace(X: torch.Tensor) -> torch.Tensor:
-    return X.diagonal(dim1=-2, dim2=-1).sum(-1)
