@@ -22,8 +22,8 @@ import time
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torch_lq.env import LQEnv
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.envs import LQEnv
+from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
 BATCHES = (1, 1024, 65536)

@@ -1,6 +1,6 @@
 """SB-RPG on the paper's system: relative cost error against environment steps (issue 5's benchmark).
 
-For each configuration, ``--seeds`` runs of :func:`torch_lq.train_sbrpg.train_sbrpg` with a budget of
+For each configuration, ``--seeds`` runs of :func:`torch_lq.trainers.sbrpg.train_sbrpg` with a budget of
 the largest checkpoint; the trainer's averaging and step sizes do not depend on the budget, so the
 history row with the most environment steps ≤ a checkpoint is the state a run with that budget
 ends in (``--check`` verifies this for one seed at 4·10⁶).  Configurations:
@@ -29,7 +29,7 @@ import torch
 
 from torch_lq import exact
 from torch_lq.system import LQSystem
-from torch_lq.train_sbrpg import PAPER_SETTINGS, train_sbrpg
+from torch_lq.trainers.sbrpg import PAPER_SETTINGS, train_sbrpg
 
 CONFIGS = {
     "two_point": {},

@@ -34,7 +34,7 @@ import torch_lq
 from torch_lq import exact
 from torch_lq.dataclass_cli import parse_dataclass_args
 from torch_lq.system import LQSystem
-from torch_lq.training import HISTORY_COLUMNS, TrainResult
+from torch_lq.trainers.common import HISTORY_COLUMNS, TrainResult
 
 
 @dataclass
@@ -72,8 +72,8 @@ def parse_args(argv=None) -> Args:
 # ------------------------------------------------------------------------------------------ the methods
 def _methods(args: Args) -> dict[str, tuple[bool, Callable[[LQSystem, int], TrainResult]]]:
     """name -> (stochastic?, run(system, seed))."""
-    from torch_lq.train_rpg import train_ipo, train_rpg
-    from torch_lq.train_sbrpg import PAPER_SETTINGS, train_sbrpg
+    from torch_lq.trainers.rpg import train_ipo, train_rpg
+    from torch_lq.trainers.sbrpg import PAPER_SETTINGS, train_sbrpg
 
     return {
         "RPG (exact gradient)": (False, lambda s, seed: train_rpg(s, iterations=args.rpg_iterations)),

@@ -4,7 +4,7 @@ Trains PPO and REINFORCE, as TorchRL's own examples build them (``Collector``, t
 value estimator, Adam with a linearly annealed learning rate, a ``CSVLogger``, a tqdm bar), on
 ``LQEnv(LQSystem.paper())``, and scores them every ``--eval-every`` iterations with
 :class:`torch_lq.evaluation.ExactEvaluator`: the exact optimality gap f(K, Σ) − f*, not a
-Monte Carlo estimate of it.  SB-RPG (``torch_lq.train_sbrpg``) runs on the same system for
+Monte Carlo estimate of it.  SB-RPG (``torch_lq.trainers.sbrpg``) runs on the same system for
 comparison.  Writes to ``--out`` (default ``results/agents``):
 
 - ``gap.png``: f − f* against environment steps, median and inter-quartile band over seeds,
@@ -14,7 +14,7 @@ comparison.  Writes to ``--out`` (default ``results/agents``):
 
 The agents:
 
-- actor: :class:`~torch_lq.policy.GaussianLinearPolicy` u ~ N(−Kx, LLᵀ) from K = 0,
+- actor: :class:`~torch_lq.modules.GaussianLinearPolicy` u ~ N(−Kx, LLᵀ) from K = 0,
   Σ = ``sigma0``·I (the same start as SB-RPG); it has ``get_dist``, so both losses use it as
   they use a ``ProbabilisticActor``.
 - critic: :class:`QuadraticValue`, V(x) = −(xᵀPx + c), in a ``ValueOperator``.  For every
@@ -73,12 +73,12 @@ from torchrl.objectives.value import GAE
 from torchrl.record.loggers import CSVLogger
 
 from torch_lq import exact
-from torch_lq.env import LQEnv
+from torch_lq.envs import LQEnv
 from torch_lq.evaluation import EVALUATION_COLUMNS, ExactEvaluator
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.dataclass_cli import parse_dataclass_args
 from torch_lq.system import LQSystem
-from torch_lq.train_sbrpg import train_sbrpg
+from torch_lq.trainers.sbrpg import train_sbrpg
 
 
 @dataclass

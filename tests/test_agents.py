@@ -16,9 +16,9 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torch_lq import exact
-from torch_lq.env import LQEnv
+from torch_lq.envs import LQEnv
 from torch_lq.evaluation import ExactEvaluator
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy
 
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "torchrl_agents.py"
 

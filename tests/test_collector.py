@@ -9,10 +9,10 @@ from torchrl.collectors import MultiSyncCollector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torch_lq.collectors import PerturbedRolloutCollector, rollout_statistics, sphere_perturbations
-from torch_lq.env import LQEnv
+from torch_lq.envs import LQEnv
 from torch_lq.objectives.sbrpg import SBRPGLoss
-from torch_lq.policy import GaussianLinearPolicy
-from torch_lq.returns import discounted_cost
+from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.evaluation.returns import discounted_cost
 
 D = torch.float64
 

@@ -9,9 +9,9 @@ from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type, step_mdp
 
 from torch_lq import exact
-from torch_lq.env import LQEnv
-from torch_lq.policy import GaussianLinearPolicy
-from torch_lq.returns import discounted_cost, monte_carlo_cost
+from torch_lq.envs import LQEnv
+from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.evaluation.returns import discounted_cost, monte_carlo_cost
 from torch_lq.system import LQSystem
 
 F64 = torch.float64

@@ -12,7 +12,7 @@ from torchrl.record.loggers import CSVLogger
 
 from torch_lq import exact
 from torch_lq.evaluation import EVALUATION_COLUMNS, ExactEvaluator, exact_metrics, linear_gaussian_parameters
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
 

@@ -20,7 +20,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from torch_lq import exact
-from torch_lq.exact import ConvergenceError, UnstableGainError
+from torch_lq import linalg
+from torch_lq.errors import ConvergenceError, UnstableGainError
 from torch_lq.system import LQSystem
 
 
@@ -462,7 +463,7 @@ class TestLargeStateDimension:
         K, Sigma = _policy(system20, 10, (2,), scale=0.01)
         large = self._quantities(system20, K, Sigma)
         sol_large = exact.solve_riccati(system20)
-        monkeypatch.setattr(exact, "KRONECKER_MAX_DIM", 20)
+        monkeypatch.setattr(linalg, "KRONECKER_MAX_DIM", 20)
         dense = self._quantities(system20, K, Sigma)
         sol_dense = exact.solve_riccati(system20)
         assert large["adm"].all() and dense["adm"].all()

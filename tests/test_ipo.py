@@ -6,9 +6,9 @@ from tensordict import TensorDict
 
 from torch_lq import exact
 from torch_lq.objectives import IPOLoss
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
-from torch_lq.train_rpg import train_ipo
+from torch_lq.trainers.rpg import train_ipo
 
 F64 = torch.float64
 

@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy
 
 F64 = torch.float64
 

@@ -9,11 +9,12 @@ from torchrl.record.loggers import CSVLogger
 
 from torch_lq import exact
 from torch_lq.objectives import RPGLoss
-from torch_lq.optim import NonPositiveDefiniteError, PolicyOptimizer
-from torch_lq.policy import GaussianLinearPolicy
-from torch_lq.step_sizes import theoretical_step_sizes
+from torch_lq.errors import NonPositiveDefiniteError
+from torch_lq.optim import PolicyOptimizer
+from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.exact.step_sizes import theoretical_step_sizes
 from torch_lq.system import LQSystem
-from torch_lq.train_rpg import train_rpg
+from torch_lq.trainers.rpg import train_rpg
 
 F64 = torch.float64
 

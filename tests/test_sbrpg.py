@@ -7,12 +7,13 @@ import pytest
 import torch
 
 from torch_lq import exact
-from torch_lq.cholesky import sigma_gradient
+from torch_lq.modules.cholesky import sigma_gradient
 from torch_lq.collectors import PerturbedRolloutCollector
-from torch_lq.objectives.sbrpg import DivergedRolloutError, SBRPGLoss
+from torch_lq.errors import DivergedRolloutError
+from torch_lq.objectives.sbrpg import SBRPGLoss
 from torch_lq.optim import PolicyOptimizer
-from torch_lq.policy import GaussianLinearPolicy
-from torch_lq.train_sbrpg import PAPER_SETTINGS, SBRPGTrainer, default_horizon, train_sbrpg
+from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.trainers.sbrpg import PAPER_SETTINGS, SBRPGTrainer, default_horizon, train_sbrpg
 
 D = torch.float64
 L_PAPER = 12

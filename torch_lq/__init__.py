@@ -6,28 +6,38 @@ importing torchrl.
 """
 from importlib import import_module
 
+from torch_lq import _deprecated
+from torch_lq.errors import (ConvergenceError, DivergedRolloutError, LineSearchError, NonPositiveDefiniteError,
+                             UnstableGainError)
 from torch_lq.system import LQSystem
 
 __version__ = "0.1.0"
 
 #: public name -> the module that defines it
 _LAZY = {
-    "GaussianLinearPolicy": "torch_lq.policy",
-    "LQEnv": "torch_lq.env",
-    "discounted_cost": "torch_lq.returns",
-    "monte_carlo_cost": "torch_lq.returns",
+    "GaussianLinearPolicy": "torch_lq.modules",
+    "LQEnv": "torch_lq.envs",
+    "discounted_cost": "torch_lq.evaluation.returns",
+    "monte_carlo_cost": "torch_lq.evaluation.returns",
     "ExactEvaluator": "torch_lq.evaluation",
     "linear_gaussian_parameters": "torch_lq.evaluation",
     "RPGLoss": "torch_lq.objectives",
     "IPOLoss": "torch_lq.objectives",
     "PolicyOptimizer": "torch_lq.optim",
-    "NonPositiveDefiniteError": "torch_lq.optim",
-    "theoretical_step_sizes": "torch_lq.step_sizes",
+    "theoretical_step_sizes": "torch_lq.exact.step_sizes",
+    "train_rpg": "torch_lq.trainers",
+    "train_ipo": "torch_lq.trainers",
+    "train_sbrpg": "torch_lq.trainers",
+    "SBRPGTrainer": "torch_lq.trainers",
+    "TrainResult": "torch_lq.trainers",
     "PerturbedRolloutCollector": "torch_lq.collectors",
     "SBRPGLoss": "torch_lq.objectives",
 }
 
-__all__ = ["LQSystem", *_LAZY, "__version__"]
+__all__ = ["LQSystem", "UnstableGainError", "ConvergenceError", "NonPositiveDefiniteError", "LineSearchError",
+           "DivergedRolloutError", *_LAZY, "__version__"]
+
+_deprecated.install()
 
 
 def __getattr__(name: str):

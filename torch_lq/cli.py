@@ -126,7 +126,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> dict:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> dict:
-    from torch_lq.returns import monte_carlo_cost
+    from torch_lq.evaluation.returns import monte_carlo_cost
 
     system = load_system(args.system)
     K, Sigma = load_policy(args.policy, system)
@@ -139,17 +139,17 @@ def _cmd_train(args: argparse.Namespace) -> dict:
     K0, Sigma0 = load_policy(args.init, system) if args.init else (None, None)
     start = time.perf_counter()
     if args.algo == "rpg":
-        from torch_lq.train_rpg import train_rpg
+        from torch_lq.trainers.rpg import train_rpg
 
         result = train_rpg(system, iterations=args.iterations or 250, lr_K=args.lr_K, lr_Sigma=args.lr_Sigma,
                            K0=K0, Sigma0=Sigma0, line_search=args.line_search, seed=args.seed,
                            progress=not args.json)
     elif args.algo == "ipo":
-        from torch_lq.train_rpg import train_ipo
+        from torch_lq.trainers.rpg import train_ipo
 
         result = train_ipo(system, iterations=args.iterations or 10, K0=K0, Sigma0=Sigma0, progress=not args.json)
     else:
-        from torch_lq.train_sbrpg import PAPER_SETTINGS, train_sbrpg
+        from torch_lq.trainers.sbrpg import PAPER_SETTINGS, train_sbrpg
 
         options = dict(PAPER_SETTINGS) if args.paper_settings else {}
         options.update({k: v for k, v in dict(rollouts=args.rollouts, horizon=args.horizon, radius=args.radius,
@@ -168,7 +168,7 @@ def _cmd_train(args: argparse.Namespace) -> dict:
 
 
 def _write_curve(path: Path, history: list[dict]) -> None:
-    from torch_lq.training import HISTORY_COLUMNS
+    from torch_lq.trainers.common import HISTORY_COLUMNS
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as fh:

@@ -5,7 +5,7 @@
 The Σ-step is not an SGD step on any parameter of the policy, so it cannot be expressed by
 ``torch.optim.SGD``: :class:`PolicyOptimizer` recovers G = ∇_Σ f from the gradient of the
 policy's raw Cholesky parameter (the exact inverse of the Cholesky chain rule,
-:func:`torch_lq.cholesky.sigma_gradient`), forms Σ', and writes its Cholesky factor back.  The
+:func:`torch_lq.modules.cholesky.sigma_gradient`), forms Σ', and writes its Cholesky factor back.  The
 K-step is plain SGD: the losses (:class:`~torch_lq.objectives.RPGLoss`, SB-RPG) put the
 preconditioned gradient ∇_K f · S⁻¹ in ``K.grad``, so this is eq. (4) exactly.
 
@@ -21,18 +21,11 @@ from typing import Callable
 
 import torch
 
-from torch_lq.cholesky import paper_sigma_gradient, raw_to_cholesky_gradient, sigma_gradient
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.errors import LineSearchError, NonPositiveDefiniteError
+from torch_lq.modules.cholesky import paper_sigma_gradient, raw_to_cholesky_gradient, sigma_gradient
+from torch_lq.modules.policy import GaussianLinearPolicy
 
-__all__ = ["NonPositiveDefiniteError", "LineSearchError", "LineSearchResult", "PolicyOptimizer"]
-
-
-class NonPositiveDefiniteError(ValueError):
-    """A proposed update is not finite or its Σ' = Σ − η₂ΣGΣ is not positive definite."""
-
-
-class LineSearchError(RuntimeError):
-    """Backtracking found no acceptable step within its trial budget."""
+__all__ = ["LineSearchResult", "PolicyOptimizer"]
 
 
 @dataclass(frozen=True)
@@ -59,7 +52,7 @@ def _check_lr(name: str, value) -> float:
 
 
 class PolicyOptimizer(torch.optim.Optimizer):
-    """Paper eqs. (4)–(5) on a :class:`~torch_lq.policy.GaussianLinearPolicy` from its ``.grad``.
+    """Paper eqs. (4)–(5) on a :class:`~torch_lq.modules.GaussianLinearPolicy` from its ``.grad``.
 
     Given ``K.grad`` (any direction; the RPG/SB-RPG losses put ∇_K f · S⁻¹ there) and
     ``L_raw.grad`` (the gradient of f(K, L Lᵀ) through ``L = tril(L_raw,−1) + diag(exp diag L_raw)``),
@@ -91,7 +84,7 @@ class PolicyOptimizer(torch.optim.Optimizer):
     Examples:
         >>> import torch
         >>> from torch_lq import LQSystem
-        >>> from torch_lq.policy import GaussianLinearPolicy
+        >>> from torch_lq.modules import GaussianLinearPolicy
         >>> from torch_lq.objectives import RPGLoss
         >>> system = LQSystem.paper()
         >>> policy = GaussianLinearPolicy(K=torch.zeros(3, 1), Sigma=0.5 * torch.eye(3))
@@ -154,7 +147,7 @@ class PolicyOptimizer(torch.optim.Optimizer):
     def set_cholesky_gradient(self, grad_L: torch.Tensor) -> None:
         """Store a gradient with respect to L (lower triangular) as ``L_raw.grad``.
 
-        The inverse of :func:`~torch_lq.cholesky.raw_to_cholesky_gradient`: the strictly lower
+        The inverse of :func:`~torch_lq.modules.cholesky.raw_to_cholesky_gradient`: the strictly lower
         triangle is kept and the diagonal multiplied by L_ii (∂L_ii/∂L_raw,ii = L_ii).
         """
         L_raw = self._L_raw

@@ -16,6 +16,8 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from torch_lq.linalg import operator_radius
+
 __all__ = ["LQSystem"]
 
 _KEYS = ("A", "B", "C", "D", "W", "Q", "R", "X0", "gamma", "tau")
@@ -293,7 +295,6 @@ class LQSystem:
         ρ(γ s²(A⊗A + Σ C_i⊗C_i)) = target_radius² (the operator is homogeneous of degree 2 in s).
         Handy for tests and benchmarks; every draw comes from ``generator``.
         """
-        from torch_lq.exact import operator_radius  # exact imports this module
 
         m, n = state_dim, action_dim
         g = dict(generator=generator, dtype=torch.float64)

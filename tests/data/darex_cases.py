@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from torch_lq.exact import ConvergenceError, UnstableGainError
+from torch_lq.errors import ConvergenceError, UnstableGainError
 
 __all__ = ["DarexCase", "CASES", "GAMMA"]
 

@@ -13,7 +13,7 @@ Design (why a :class:`~torchrl.collectors.BaseCollector` subclass and not a stoc
 over an environment that carries the perturbation in its state): the stock collector steps the
 environment through TensorDicts, about 100–200 µs of Python per step (notes §1), which alone
 would take most of the 10 s budget of a 4·10⁶-step run.  Here one batch is a pure-tensor loop over
-:meth:`LQEnv.step_tensors <torch_lq.env.LQEnv.step_tensors>` (:func:`rollout_statistics`), about
+:meth:`LQEnv.step_tensors <torch_lq.envs.LQEnv.step_tensors>` (:func:`rollout_statistics`), about
 0.4 µs per transition at M = 100, and the collector still presents the standard interface: it
 iterates, counts ``frames_per_batch``/``total_frames`` in environment steps, yields TensorDicts in
 TorchRL's frames layout ``[rollouts, time]``, has ``set_seed``/``state_dict``/``load_state_dict``/
@@ -33,8 +33,8 @@ from torch import nn
 from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 
-from torch_lq.env import LQEnv
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.envs import LQEnv
+from torch_lq.modules import GaussianLinearPolicy
 
 __all__ = ["ESTIMATORS", "DEFAULT_RADIUS", "PerturbedRolloutCollector", "rollout_statistics",
            "sphere_perturbations", "crn_blocks"]
@@ -97,11 +97,11 @@ def rollout_statistics(env: LQEnv, K: torch.Tensor, L: torch.Tensor, *, horizon:
     """Roll out one policy per batch element for ``horizon`` steps: the hot loop of SB-RPG.
 
     The policy of element b is u = −K_b x + L_b ε (ε = the environment's ``action_noise``, as in
-    :class:`~torch_lq.policy.GaussianLinearPolicy`), so Σ_b = L_b L_bᵀ; L_b need only be lower
+    :class:`~torch_lq.modules.GaussianLinearPolicy`), so Σ_b = L_b L_bᵀ; L_b need only be lower
     triangular with a non-zero diagonal (log π uses log|L_ii|, valid for either sign).
 
     Args:
-        env: an :class:`~torch_lq.env.LQEnv` with batch size (B,); its generator supplies x₀ and
+        env: an :class:`~torch_lq.envs.LQEnv` with batch size (B,); its generator supplies x₀ and
             every noise draw, with its common-random-number rule.
         K: gains [B, n, m] (or broadcastable).
         L: Cholesky factors [B, n, n] (or broadcastable).
@@ -165,11 +165,11 @@ class PerturbedRolloutCollector(BaseCollector):
     """Batches of perturbed-policy rollouts for SB-RPG (paper Algorithm 1; DESIGN.md §3).
 
     Args:
-        create_env_fn: an :class:`~torch_lq.env.LQEnv`, or a callable returning one (called with
+        create_env_fn: an :class:`~torch_lq.envs.LQEnv`, or a callable returning one (called with
             ``create_env_kwargs``).  Its batch must be (blocks·M,) with blocks = 4 for
             ``two_point`` (and ``common_random_numbers=4``) or 2 for ``one_point`` (and
             ``common_random_numbers=1``): see :meth:`make_env`.
-        policy: the :class:`~torch_lq.policy.GaussianLinearPolicy` being trained (no population
+        policy: the :class:`~torch_lq.modules.GaussianLinearPolicy` being trained (no population
             dims).  The collector reads its current K and L at every batch, so updating the
             policy in place is all :meth:`update_policy_weights_` needs in one process.
         frames_per_batch: environment steps per batch, which must equal blocks·M·l.
@@ -207,7 +207,7 @@ class PerturbedRolloutCollector(BaseCollector):
 
     Examples:
         >>> from torch_lq import LQSystem
-        >>> from torch_lq.policy import GaussianLinearPolicy
+        >>> from torch_lq.modules import GaussianLinearPolicy
         >>> system = LQSystem.paper()
         >>> policy = GaussianLinearPolicy(3, 1)
         >>> env = PerturbedRolloutCollector.make_env(system, rollouts=8, seed=0)
@@ -256,7 +256,7 @@ class PerturbedRolloutCollector(BaseCollector):
     # ------------------------------------------------------------------ construction
     @staticmethod
     def make_env(system, *, rollouts: int, estimator: str = "two_point", seed: int | None = 0, **env_kwargs) -> LQEnv:
-        """The :class:`~torch_lq.env.LQEnv` this collector needs for M = ``rollouts`` perturbations."""
+        """The :class:`~torch_lq.envs.LQEnv` this collector needs for M = ``rollouts`` perturbations."""
         return LQEnv(system, batch_size=(crn_blocks(estimator) * int(rollouts),), seed=seed,
                      common_random_numbers=_SHARED_NOISE[estimator], **env_kwargs)
 

@@ -5,8 +5,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torch_lq import exact
-from torch_lq.objectives.rpg import ModelBasedLoss
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.objectives.common import ModelBasedLoss
 from torch_lq.system import LQSystem
 
 __all__ = ["IPOLoss"]
@@ -45,7 +45,7 @@ class IPOLoss(ModelBasedLoss):
     Examples:
         >>> import torch
         >>> from torch_lq import LQSystem
-        >>> from torch_lq.policy import GaussianLinearPolicy
+        >>> from torch_lq.modules import GaussianLinearPolicy
         >>> system = LQSystem.paper()
         >>> policy = GaussianLinearPolicy(K=torch.zeros(3, 1), Sigma=0.5 * torch.eye(3))
         >>> loss, optim = IPOLoss(policy, system), torch.optim.SGD(policy.parameters(), lr=1.0)

@@ -8,18 +8,14 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from torch_lq.cholesky import paper_sigma_gradient, sigma_gradient
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.errors import DivergedRolloutError
+from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
+from torch_lq.modules.policy import GaussianLinearPolicy
 
-__all__ = ["PULLBACKS", "SBRPGLoss", "DivergedRolloutError"]
+__all__ = ["PULLBACKS", "SBRPGLoss"]
 
 #: The Σ pull-backs of DESIGN.md §4.1: the exact inverse of the Cholesky map, and the paper's ½L⁻¹ĝ_L.
 PULLBACKS = ("cholesky", "paper")
-
-
-class DivergedRolloutError(RuntimeError):
-    """A batch's rollout costs or state moments, or the estimates made from them, are not finite
-    (a perturbed policy's state diverged)."""
 
 
 class SBRPGLoss(LossModule):
@@ -38,7 +34,7 @@ class SBRPGLoss(LossModule):
     (d₁/r₁²) mean f̂(K+U_i) U_i.  ĝ_L is pulled back to a symmetric Ĝ ≈ ∇_Σ f:
 
     - ``pullback="cholesky"`` (default): Ĝ = the exact inverse of ∇_L f = tril(2 G L)
-      (:func:`torch_lq.cholesky.sigma_gradient`);
+      (:func:`torch_lq.modules.cholesky.sigma_gradient`);
     - ``pullback="paper"``: Ĝ = sym(½ L⁻¹ ĝ_L), the paper's formula symmetrised (DESIGN.md §4.1:
       it halves off-diagonal entries for diagonal L), kept to show the difference.
 
@@ -93,7 +89,7 @@ class SBRPGLoss(LossModule):
 
     Examples:
         >>> from torch_lq import LQSystem
-        >>> from torch_lq.policy import GaussianLinearPolicy
+        >>> from torch_lq.modules import GaussianLinearPolicy
         >>> from torch_lq.collectors import PerturbedRolloutCollector
         >>> from torch_lq.optim import PolicyOptimizer
         >>> system = LQSystem.paper()

@@ -6,9 +6,10 @@ from dataclasses import dataclass, field
 import torch
 
 from torch_lq import exact
+from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
-__all__ = ["TrainResult", "progress_row", "log_metrics", "HISTORY_COLUMNS"]
+__all__ = ["initial_policy", "TrainResult", "progress_row", "log_metrics", "HISTORY_COLUMNS"]
 
 #: The columns of every history row (and of the CSV files written from it).
 HISTORY_COLUMNS = ("iteration", "env_steps", "cost", "abs_error", "rel_error", "K_error", "Sigma_error",
@@ -59,3 +60,25 @@ def log_metrics(logger, metrics: dict, step: int) -> None:
     for key, value in metrics.items():
         if key != "iteration":
             logger.log_scalar(key, float(value), step=step)
+
+
+def initial_policy(system: LQSystem, K0=None, Sigma0=None) -> GaussianLinearPolicy:
+    """The starting policy: K0 (default 0) and Σ0 (default 0.5·I), checked admissible.
+
+    Raises:
+        torch_lq.exact.UnstableGainError: K0 (or K = 0 when K0 is None) is not admissible.
+    """
+    n, m, dtype = system.action_dim, system.state_dim, system.dtype
+    K = torch.zeros(n, m, dtype=dtype, device=system.device) if K0 is None else K0
+    Sigma = 0.5 * torch.eye(n, dtype=dtype, device=system.device) if Sigma0 is None else Sigma0
+    policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype, device=system.device)
+    if (policy.action_dim, policy.state_dim) != (n, m):
+        raise ValueError(f"K0 must have shape [n, m] = [{n}, {m}], got {tuple(policy.K.shape)}")
+    rho = float(exact.spectral_radius(system, policy.K.detach()))
+    if not rho < 1:
+        which = "K = 0 (the default initial gain)" if K0 is None else "the initial gain K0"
+        raise exact.UnstableGainError(
+            f"{which} is not admissible for this system: ρ(γ𝓛_K) = {rho:.6g} ≥ 1. Give an admissible initial "
+            f"policy (K0=..., or --init POLICY on the command line), e.g. a stabilising gain such as "
+            f"exact.solve_riccati(system).K")
+    return policy

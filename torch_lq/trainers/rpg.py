@@ -1,12 +1,12 @@
 """Training loops for the model-based methods: RPG (paper §3) and IPO (policy iteration).
 
-Both run TorchRL's usual loop on a :class:`~torch_lq.policy.GaussianLinearPolicy`,
+Both run TorchRL's usual loop on a :class:`~torch_lq.modules.GaussianLinearPolicy`,
 
     loss_td = loss(td); loss_td["loss_objective"].backward(); optimizer.step()
 
 with :class:`~torch_lq.objectives.RPGLoss` + :class:`~torch_lq.optim.PolicyOptimizer` (RPG) or
 :class:`~torch_lq.objectives.IPOLoss` + ``torch.optim.SGD(lr=1)`` (IPO), and return a
-:class:`~torch_lq.training.TrainResult` with one :func:`~torch_lq.training.progress_row` per
+:class:`~torch_lq.trainers.common.TrainResult` with one :func:`~torch_lq.trainers.common.progress_row` per
 iteration (row 0: the initial policy).  Optional: a tqdm bar and any ``torchrl.record.loggers``
 logger (e.g. ``CSVLogger``), which receives every row and the loss diagnostics per iteration.
 """
@@ -21,38 +21,17 @@ import tqdm
 from tensordict import TensorDict
 
 from torch_lq import exact
+from torch_lq.errors import NonPositiveDefiniteError
+from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.objectives import IPOLoss, RPGLoss
-from torch_lq.optim import NonPositiveDefiniteError, PolicyOptimizer
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.optim import PolicyOptimizer
 from torch_lq.system import LQSystem
-from torch_lq.training import TrainResult, log_metrics, progress_row
+from torch_lq.trainers.common import TrainResult, initial_policy, log_metrics, progress_row
 
-__all__ = ["train_rpg", "train_ipo", "initial_policy"]
+__all__ = ["train_rpg", "train_ipo"]
 
 #: Default step sizes η₁ = η₂ = 0.5 (the paper's system reaches 1e-9 relative error in about 190 iterations).
 DEFAULT_LR = 0.5
-
-
-def initial_policy(system: LQSystem, K0=None, Sigma0=None) -> GaussianLinearPolicy:
-    """The starting policy: K0 (default 0) and Σ0 (default 0.5·I), checked admissible.
-
-    Raises:
-        torch_lq.exact.UnstableGainError: K0 (or K = 0 when K0 is None) is not admissible.
-    """
-    n, m, dtype = system.action_dim, system.state_dim, system.dtype
-    K = torch.zeros(n, m, dtype=dtype, device=system.device) if K0 is None else K0
-    Sigma = 0.5 * torch.eye(n, dtype=dtype, device=system.device) if Sigma0 is None else Sigma0
-    policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype, device=system.device)
-    if (policy.action_dim, policy.state_dim) != (n, m):
-        raise ValueError(f"K0 must have shape [n, m] = [{n}, {m}], got {tuple(policy.K.shape)}")
-    rho = float(exact.spectral_radius(system, policy.K.detach()))
-    if not rho < 1:
-        which = "K = 0 (the default initial gain)" if K0 is None else "the initial gain K0"
-        raise exact.UnstableGainError(
-            f"{which} is not admissible for this system: ρ(γ𝓛_K) = {rho:.6g} ≥ 1. Give an admissible initial "
-            f"policy (K0=..., or --init POLICY on the command line), e.g. a stabilising gain such as "
-            f"exact.solve_riccati(system).K")
-    return policy
 
 
 def train_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = DEFAULT_LR,

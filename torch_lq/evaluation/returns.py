@@ -13,8 +13,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torch_lq.env import LQEnv
-from torch_lq.policy import GaussianLinearPolicy
+from torch_lq.envs import LQEnv
+from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
 __all__ = ["discounted_cost", "monte_carlo_cost"]

@@ -59,7 +59,7 @@ class LQEnv(EnvBase):
 
     - ``observation`` [*bs, m]: the state x.
     - ``action_noise`` [*bs, n]: a standard-normal ε drawn by the environment at each reset and
-      step; :class:`~torch_lq.policy.GaussianLinearPolicy` samples u = −Kx + Lε with it, so the
+      step; :class:`~torch_lq.modules.GaussianLinearPolicy` samples u = −Kx + Lε with it, so the
       environment's seed alone fixes every draw of a rollout.
     - ``diverged`` [*bs, 1] (bool): the trajectory's state has left the representable range
       (see below).
@@ -92,7 +92,7 @@ class LQEnv(EnvBase):
     :meth:`draw_action_noise` and :meth:`step_tensors` are what ``_reset``/``_step`` use.
 
     Examples:
-        >>> from torch_lq.policy import GaussianLinearPolicy
+        >>> from torch_lq.modules import GaussianLinearPolicy
         >>> env = LQEnv(LQSystem.paper(), batch_size=(8,), seed=0)
         >>> policy = GaussianLinearPolicy(3, 1)
         >>> rollout = env.rollout(5, policy, break_when_any_done=False)

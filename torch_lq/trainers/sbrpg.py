@@ -55,12 +55,12 @@ import tqdm
 
 from torch_lq import exact
 from torch_lq.collectors.perturbed import PerturbedRolloutCollector, crn_blocks, rollout_statistics
-from torch_lq.env import LQEnv
-from torch_lq.objectives.sbrpg import DivergedRolloutError, SBRPGLoss
-from torch_lq.optim import NonPositiveDefiniteError, PolicyOptimizer
+from torch_lq.envs import LQEnv
+from torch_lq.errors import DivergedRolloutError, NonPositiveDefiniteError
+from torch_lq.objectives.sbrpg import SBRPGLoss
+from torch_lq.optim import PolicyOptimizer
 from torch_lq.system import LQSystem
-from torch_lq.train_rpg import initial_policy                # the trainers' shared start
-from torch_lq.training import TrainResult, log_metrics, progress_row
+from torch_lq.trainers.common import TrainResult, initial_policy, log_metrics, progress_row
 
 __all__ = ["SBRPGTrainer", "train_sbrpg", "default_horizon", "STEP_RULES", "DEFAULTS", "PAPER_SETTINGS",
            "HORIZON_TOLERANCE"]
@@ -121,7 +121,7 @@ class SBRPGTrainer:
         max_retries: halvings tried per iteration before the step is skipped.
         control_variates: the loss's noise control variates (default: on for ``two_point``).
         K0, Sigma0: initial policy (default K = 0, Σ = 0.5·I); K0 must be admissible (checked with the
-            closed form by :func:`~torch_lq.train_rpg.initial_policy`, as in every trainer; the
+            closed form by :func:`~torch_lq.trainers.rpg.initial_policy`, as in every trainer; the
             algorithm itself never uses it).
         seed: seeds the environment, the perturbations and the probe (all derived from it).
 
@@ -355,7 +355,7 @@ def train_sbrpg(system: LQSystem, *, budget: int = 1_000_000, rollouts: int = 10
             :data:`DEFAULTS`); ``**PAPER_SETTINGS`` runs the paper's own algorithm.
 
     Returns:
-        A :class:`~torch_lq.training.TrainResult`: the averaged policy, one row per iteration (row 0
+        A :class:`~torch_lq.trainers.common.TrainResult`: the averaged policy, one row per iteration (row 0
         the initial policy; ``cost``/``rel_error`` are those of the averaged policy, the returned
         one; also ``iterate_rel_error``, that of the current iterate, ``rejected_steps`` and ``wall_s``),
         ``env_steps`` ≤ ``budget``.

@@ -9,7 +9,7 @@ a training loop calls every k iterations: it reads the agent's current (K, Σ) a
   ``Sigma_error`` = ‖Σ − Σ*‖_F, ``admissible`` and ``spectral_radius`` = ρ(γ𝓛_K): exact
   numbers, no Monte Carlo;
 - for comparison, the agent's own Monte Carlo estimates from ``rollouts`` trajectories of
-  ``horizon`` steps in :class:`~torch_lq.env.LQEnv`, driven by the agent's actor itself (not
+  ``horizon`` steps in :class:`~torch_lq.envs.LQEnv`, driven by the agent's actor itself (not
   by a policy rebuilt from (K, Σ), so an error in reading (K, Σ) shows up as a disagreement):
   ``mc_return`` = mean Σ_{t<l} γ^t r_t (the discounted return the agent maximises, reward
   r_t = −(x_tᵀQx_t + u_tᵀRu_t)), ``mc_cost`` = mean Σ_{t<l} γ^t (−r_t + τ log π(u_t|x_t)) and
@@ -22,7 +22,7 @@ diverged gives mc_cost = mc_cost_se = +inf and mc_return = −inf.
 
 Examples:
     >>> from torch_lq.system import LQSystem
-    >>> from torch_lq.policy import GaussianLinearPolicy
+    >>> from torch_lq.modules import GaussianLinearPolicy
     >>> system = LQSystem.paper()
     >>> evaluator = ExactEvaluator(system, every=10, rollouts=500, seed=0)
     >>> row = evaluator(GaussianLinearPolicy(3, 1), iteration=0, env_steps=0)
@@ -40,9 +40,9 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torch_lq import exact
-from torch_lq.env import LQEnv
-from torch_lq.policy import GaussianLinearPolicy
-from torch_lq.returns import discounted_cost
+from torch_lq.envs import LQEnv
+from torch_lq.evaluation.returns import discounted_cost
+from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
 __all__ = ["EVALUATION_COLUMNS", "ExactEvaluator", "exact_metrics", "linear_gaussian_parameters"]
@@ -74,7 +74,7 @@ def linear_gaussian_parameters(actor, system: LQSystem, *, in_key="observation")
 
     Accepts:
 
-    - a :class:`~torch_lq.policy.GaussianLinearPolicy` without population dims: K and Σ = LLᵀ
+    - a :class:`~torch_lq.modules.GaussianLinearPolicy` without population dims: K and Σ = LLᵀ
       are read from its parameters;
     - any other TensorDict actor with a ``get_dist(tensordict)`` method (TorchRL's
       ``ProbabilisticActor``, a ``ProbabilisticTensorDictSequential``, ...) whose distribution

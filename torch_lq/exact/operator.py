@@ -1,0 +1,100 @@
+"""The closed-loop operator of a system under a gain K, and admissibility (docs/theory.md §2.2).
+
+Conventions: the policy is u ~ N(−Kx, Σ) with K of shape [..., n, m] and Σ of shape
+[..., n, n]; leading dimensions broadcast (a population of gains is one call).  The
+closed-loop operator on symmetric m×m matrices is written with factor matrices
+
+    𝓛_K(X) = Σ_k F_k X F_kᵀ,   F = (A − BK, C_1, …, C_p, D_1 K, …, D_q K),
+
+and its adjoint 𝓛_K*(P) = Σ_k F_kᵀ P F_k.  A gain is admissible iff ρ(γ𝓛_K) < 1.  Without
+multiplicative noise ρ(γ𝓛_K) = γ ρ(A − BK)² at every m."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from torch_lq.errors import UnstableGainError
+from torch_lq.linalg import apply_factors, is_stable_stack, operator_radius, radius_text
+from torch_lq.system import LQSystem
+
+
+__all__ = ["closed_loop_factors", "spectral_radius", "is_admissible"]
+
+
+def _as_param(system: LQSystem, value, name: str, shape_tail: tuple[int, int]) -> torch.Tensor:
+    if (isinstance(value, torch.Tensor) and value.is_complex()) or isinstance(value, complex):
+        raise TypeError(f"{name} must be real, got complex input")
+    try:
+        tensor = torch.as_tensor(value, dtype=system.dtype, device=system.device)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise TypeError(f"{name} must be a real numeric array of shape [..., {shape_tail[0]}, {shape_tail[1]}]: "
+                        f"{err}") from None
+    if tensor.ndim < 2 or tuple(tensor.shape[-2:]) != shape_tail:
+        raise ValueError(f"{name} must have shape [..., {shape_tail[0]}, {shape_tail[1]}], got {tuple(tensor.shape)}")
+    if not torch.isfinite(tensor).all():
+        raise ValueError(f"{name} must be finite, got NaN or Inf entries")
+    return tensor
+
+
+def as_gain(system: LQSystem, K) -> torch.Tensor:
+    return _as_param(system, K, "K", (system.action_dim, system.state_dim))
+
+
+def as_covariance(system: LQSystem, Sigma) -> torch.Tensor:
+    """Σ: symmetric (relative tolerance), PSD, and PD when τ > 0 (its log-det enters f)."""
+    n = system.action_dim
+    Sigma = _as_param(system, Sigma, "Sigma", (n, n))
+    scale = Sigma.detach().abs().amax(dim=(-2, -1)).clamp_min(torch.finfo(Sigma.dtype).tiny)
+    if ((Sigma - Sigma.mT).detach().abs().amax(dim=(-2, -1)) > 1e-8 * scale).any():
+        raise ValueError(f"Sigma must be symmetric (relative tolerance 1e-8), shape [..., {n}, {n}]")
+    eig = torch.linalg.eigvalsh(Sigma.detach())
+    floor = 1e3 * torch.finfo(Sigma.dtype).eps * eig.abs().amax(-1)
+    if system.tau > 0 and not (eig.amin(-1) > floor).all():
+        raise ValueError("Sigma must be positive definite when tau > 0 (its log-determinant enters the cost), "
+                         f"got smallest eigenvalue {float(eig.amin()):.3g}")
+    if not (eig.amin(-1) >= -floor).all():
+        raise ValueError(f"Sigma must be positive semidefinite, got smallest eigenvalue {float(eig.amin()):.3g}")
+    return Sigma
+
+
+def factors(system: LQSystem, K: torch.Tensor) -> torch.Tensor:
+    A_K = (system.A - system.B @ K).unsqueeze(-3)
+    if system.C.shape[0] + system.D.shape[0] == 0:
+        return A_K
+    C = system.C.expand(*K.shape[:-2], *system.C.shape)
+    DK = system.D @ K.unsqueeze(-3)
+    return torch.cat([A_K, C, DK], dim=-3)
+
+
+def scaled_factors(system: LQSystem, K: torch.Tensor) -> torch.Tensor:
+    """√γ F, so that Σ_k (√γF_k) X (√γF_k)ᵀ = γ𝓛_K(X)."""
+    return factors(system, K) * math.sqrt(system.gamma)
+
+
+def closed_loop_factors(system: LQSystem, K: torch.Tensor) -> torch.Tensor:
+    """The factors F = (A − BK, C_i, D_j K) of 𝓛_K, stacked as [..., 1 + p + q, m, m]."""
+    return factors(system, as_gain(system, K))
+
+
+def require_admissible(F: torch.Tensor) -> None:
+    ok = is_stable_stack(F)
+    if not ok.all():
+        raise UnstableGainError(f"K is not admissible: the spectral radius of γ𝓛_K is "
+                                f"{radius_text(F.reshape(-1, *F.shape[-3:])[~ok.reshape(-1)][0])} ≥ 1 "
+                                "(the discounted cost is infinite)")
+
+
+def spectral_radius(system: LQSystem, K: torch.Tensor, *, max_iter: int = 400, tol: float = 1e-10) -> torch.Tensor:
+    """ρ(γ𝓛_K), batched over the leading dimensions of K (no gradient).
+
+    Exact (eigenvalues) without multiplicative noise or for m ≤ ``KRONECKER_MAX_DIM``; else
+    Arnoldi with at most ``max_iter`` Krylov vectors and Ritz residual ≤ ``tol``·ρ (about 0.3 s
+    at m = 100).  See :func:`operator_radius`.
+    """
+    return operator_radius(scaled_factors(system, as_gain(system, K)), tol=tol, max_dim=max_iter)
+
+
+def is_admissible(system: LQSystem, K: torch.Tensor) -> torch.Tensor:
+    """True where ρ(γ𝓛_K) < 1 (mean-square stability with discount), batched over K."""
+    return is_stable_stack(scaled_factors(system, as_gain(system, K)))

@@ -1,0 +1,209 @@
+"""Pure-tensor linear algebra of the closed-loop operator X ↦ Σ_k F_k X F_kᵀ (docs/theory.md §2.2).
+
+Everything here acts on a stack of factor matrices F [..., k, m, m] and knows nothing of an
+:class:`~torch_lq.system.LQSystem`, so that the system (for its random draws) and the closed forms
+of :mod:`torch_lq.exact` can both use it.  Two numerical paths, chosen by the state dimension m:
+
+- m ≤ ``KRONECKER_MAX_DIM``: the operator as a dense matrix on the m(m+1)/2 coordinates of a
+  symmetric matrix; generalised Lyapunov (Stein) equations are one dense solve, ρ is exact.
+- larger m: Smith doubling for the F_0 term inside a fixed point on the others (a regular
+  splitting, convergent exactly when ρ < 1); stability is certified by Collatz–Wielandt bounds
+  on the PSD cone and ρ itself comes from Arnoldi.
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import torch
+
+from torch_lq.errors import ConvergenceError
+
+__all__ = ["KRONECKER_MAX_DIM", "effective_tol", "apply_factors", "operator_matrix", "operator_radius",
+           "is_stable_stack", "radius_text", "solve_stein", "smith", "trace"]
+
+#: Largest state dimension solved with the dense (Kronecker) operator; above it, doubling.
+KRONECKER_MAX_DIM = 16
+
+
+def effective_tol(tol: float, dtype: torch.dtype) -> float:
+    """A requested relative tolerance, raised to what the dtype can reach (64 machine epsilons)."""
+    return max(float(tol), 64 * torch.finfo(dtype).eps)
+
+
+def apply_factors(F: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """Σ_k F_k X F_kᵀ for a stack F [..., k, m, m]."""
+    return (F @ X.unsqueeze(-3) @ F.mT).sum(-3)
+
+
+@functools.lru_cache(maxsize=64)
+def _sym_index(m: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(i, j) of the upper triangle (the coordinates of a symmetric matrix) and, for each of the
+    m² row-major entries, the coordinate it belongs to."""
+    i, j = torch.triu_indices(m, m, device=device)
+    full = torch.empty(m * m, dtype=torch.long, device=device)
+    coords = torch.arange(i.numel(), device=device)
+    full[i * m + j] = coords
+    full[j * m + i] = coords
+    return i, j, full
+
+
+def operator_matrix(F: torch.Tensor) -> torch.Tensor:
+    """The matrix of X ↦ Σ_k F_k X F_kᵀ on symmetric X, in the coordinates (X_ij)_{i≤j}.
+
+    Row (a, b) of the m²×m² Kronecker matrix Σ_k F_k⊗F_k is Σ_k F_k[a, :] ⊗ F_k[b, :]; its
+    columns (c, d) and (d, c) both act on the coordinate X_cd.
+    """
+    m = F.shape[-1]
+    i, j, full = _sym_index(m, F.device)
+    rows = (F[..., i, :].movedim(-3, -1) @ F[..., j, :].movedim(-3, -2)).flatten(-2)   # [..., s, m²]
+    out = rows.new_zeros(*rows.shape[:-1], i.numel())
+    return out.index_add(-1, full, rows)
+
+
+def _kron_solve(F: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
+    """X = Y + Σ_k F_k X F_kᵀ as one dense solve on the symmetric coordinates (Y symmetric)."""
+    m = F.shape[-1]
+    i, j, full = _sym_index(m, F.device)
+    T = operator_matrix(F)
+    lhs = torch.eye(T.shape[-1], dtype=T.dtype, device=T.device) - T
+    x = torch.linalg.solve(lhs, Y[..., i, j].unsqueeze(-1)).squeeze(-1)
+    return x[..., full].unflatten(-1, (m, m))
+
+
+def operator_radius(F: torch.Tensor, *, tol: float = 1e-10, max_dim: int = 400) -> torch.Tensor:
+    """ρ of X ↦ Σ_k F_k X F_kᵀ for a stack F [..., k, m, m], batched (no gradient).
+
+    k = 1: ρ(F_0)² exactly.  m ≤ ``KRONECKER_MAX_DIM``: eigenvalues of the dense operator on
+    symmetric matrices (its Perron root has a PSD eigenvector, so it lives there).  Otherwise
+    Arnoldi on symmetric matrices until the Ritz residual of the dominant Ritz value is below
+    ``tol`` times it (``max_dim`` Krylov vectors at most).
+    """
+    with torch.no_grad():
+        k, m = F.shape[-3], F.shape[-1]
+        if k == 1:
+            return torch.linalg.eigvals(F[..., 0, :, :]).abs().amax(-1) ** 2
+        if m <= KRONECKER_MAX_DIM:
+            return torch.linalg.eigvals(operator_matrix(F)).abs().amax(-1)
+        flat = F.reshape(-1, k, m, m)
+        rho = [_arnoldi_radius(f, tol=tol, max_dim=max_dim) for f in flat]
+        return torch.stack(rho).reshape(F.shape[:-3])
+
+
+def _arnoldi_radius(F: torch.Tensor, *, tol: float, max_dim: int) -> torch.Tensor:
+    """Largest |eigenvalue| of X ↦ Σ F_k X F_kᵀ on symmetric m×m matrices, by Arnoldi from I
+    (classical Gram–Schmidt twice, no restarts; Ritz values checked at growing intervals)."""
+    m = F.shape[-1]
+    dim = min(max_dim, m * (m + 1) // 2)
+    tol = effective_tol(tol, F.dtype)
+    V = F.new_zeros(dim + 1, m, m)
+    H = F.new_zeros(dim + 1, dim)
+    V[0] = torch.eye(m, dtype=F.dtype, device=F.device) / math.sqrt(m)
+    next_check = 10
+    for j in range(dim):
+        w = apply_factors(F, V[j])
+        w = (w + w.mT) / 2
+        for _ in range(2):
+            h = torch.tensordot(V[: j + 1], w, dims=([1, 2], [0, 1]))
+            w = w - torch.tensordot(h, V[: j + 1], dims=1)
+            H[: j + 1, j] += h
+        beta = w.norm()
+        H[j + 1, j] = beta
+        breakdown = bool(beta <= 64 * torch.finfo(F.dtype).eps * H[: j + 2, : j + 1].norm())
+        if breakdown or j + 1 >= next_check or j + 1 == dim:
+            next_check += max(10, next_check // 4)
+            ev, Y = torch.linalg.eig(H[: j + 1, : j + 1])
+            top = int(ev.abs().argmax())
+            theta, y = ev[top].abs(), Y[:, top]
+            if breakdown or float(beta * y[-1].abs() / y.norm()) <= tol * float(theta):
+                return theta
+        V[j + 1] = w / beta
+    raise ConvergenceError(f"Arnoldi for the spectral radius did not reach relative residual {tol:g} "
+                           f"with {dim} Krylov vectors")
+
+
+def _certify(F: torch.Tensor, *, max_iter: int = 200) -> bool | None:
+    """Decide ρ(Σ F_k⊗F_k) < 1 for one stack F [k, m, m] from Collatz–Wielandt bounds.
+
+    The regular splitting X_{i+1} = I + F_0 X_{i+1} F_0ᵀ + N(X_i) (N the noise factors, Smith
+    doubling for the first) gives T(X_{i+1}) = X_{i+1} − I + N(X_{i+1} − X_i) for T = 𝓛 the
+    whole operator.  N(ΔX) ⪯ I/2 certifies T(X) ⪯ (1 − 1/(2λ_max X)) X, so ρ < 1; N(ΔX) ⪰ I
+    certifies T(X) ⪰ X, so ρ ≥ 1.  Returns None when neither happened in ``max_iter`` steps.
+    """
+    F0, N = F[0], F[1:]
+    if float(torch.linalg.eigvals(F0).abs().max()) >= 1:
+        return False
+    eye = torch.eye(F.shape[-1], dtype=F.dtype, device=F.device)
+    tol = effective_tol(0.0, F.dtype)
+    X = torch.zeros_like(eye)
+    for _ in range(max_iter):
+        X_new = smith(F0, eye + apply_factors(N, X), tol=tol)
+        step = torch.linalg.eigvalsh(apply_factors(N, X_new - X))
+        X = X_new
+        if float(X.norm()) * 1e3 * tol > 0.5:      # too close to the boundary for the bound
+            return None
+        if float(step.max()) <= 0.5:
+            return True
+        if float(step.min()) >= 1:
+            return False
+    return None
+
+
+def is_stable_stack(F: torch.Tensor) -> torch.Tensor:
+    """ρ(Σ F_k⊗F_k) < 1 for a scaled stack F [..., k, m, m], batched (bool tensor)."""
+    k, m = F.shape[-3], F.shape[-1]
+    with torch.no_grad():
+        if k == 1 or m <= KRONECKER_MAX_DIM:
+            return operator_radius(F) < 1
+        flat = F.reshape(-1, k, m, m)
+        verdict = [_certify(f) for f in flat]
+        verdict = [bool(operator_radius(f) < 1) if v is None else v for v, f in zip(verdict, flat)]
+        return torch.tensor(verdict, device=F.device).reshape(F.shape[:-3])
+
+
+def radius_text(F: torch.Tensor) -> str:
+    """ρ for an error message; Arnoldi may fail where the certificate already decided."""
+    try:
+        return f"{float(operator_radius(F)):.6g}"
+    except ConvergenceError:
+        return "(not computed)"
+
+
+def solve_stein(F: torch.Tensor, Y: torch.Tensor, *, tol: float, max_iter: int) -> torch.Tensor:
+    """Solve X = Y + Σ_k F_k X F_kᵀ for X (F already scaled by √γ, Y symmetric).
+
+    m ≤ ``KRONECKER_MAX_DIM``: one dense solve.  Larger m: Smith doubling for the k = 0 factor
+    inside a fixed point on the others (a regular splitting, which converges whenever the whole
+    operator has spectral radius below one), started from the k = 0 solution.
+    """
+    m, k = F.shape[-1], F.shape[-3]
+    if m <= KRONECKER_MAX_DIM:
+        return _kron_solve(F, Y)
+    tol = effective_tol(tol, F.dtype)
+    F0, N = F[..., 0, :, :], F[..., 1:, :, :]
+    X = smith(F0, Y, tol=tol)
+    if k == 1:
+        return (X + X.mT) / 2
+    for _ in range(max_iter):
+        X_new = smith(F0, Y + apply_factors(N, X), tol=tol)
+        done = ((X_new - X).norm(dim=(-2, -1)) <= tol * X_new.norm(dim=(-2, -1))).all()
+        X = X_new
+        if done:
+            return (X + X.mT) / 2
+    raise ConvergenceError(f"generalised Lyapunov fixed point did not converge in {max_iter} iterations")
+
+
+def smith(F0: torch.Tensor, Y: torch.Tensor, *, tol: float, max_doublings: int = 64) -> torch.Tensor:
+    """Smith doubling for X = Y + F0 X F0ᵀ: X ← X + G X Gᵀ, G ← G², from X = Y, G = F0."""
+    X, G = Y, F0
+    for _ in range(max_doublings):
+        step = G @ X @ G.mT
+        X = X + step
+        if (step.norm(dim=(-2, -1)) <= tol * X.norm(dim=(-2, -1))).all():
+            return X
+        G = G @ G
+    raise ConvergenceError(f"Smith doubling did not converge in {max_doublings} doublings (is ρ(√γ(A−BK)) < 1?)")
+
+
+def trace(X: torch.Tensor) -> torch.Tensor:
+    return X.diagonal(dim1=-2, dim2=-1).sum(-1)
