@@ -135,33 +135,25 @@ def _cmd_simulate(args: argparse.Namespace) -> dict:
 
 
 def _cmd_train(args: argparse.Namespace) -> dict:
+    from torch_lq.trainers.api import train
+
     system = load_system(args.system)
     K0, Sigma0 = load_policy(args.init, system) if args.init else (None, None)
     start = time.perf_counter()
-    if args.algo == "rpg":
-        from torch_lq.trainers.rpg import train_rpg
+    options = {}
+    if args.algo == "sbrpg" and args.paper_settings:
+        from torch_lq.trainers.sbrpg import PAPER_SETTINGS
 
-        result = train_rpg(system, iterations=args.iterations or 250, lr_K=args.lr_K, lr_Sigma=args.lr_Sigma,
-                           K0=K0, Sigma0=Sigma0, line_search=args.line_search, seed=args.seed,
-                           progress=not args.json)
-    elif args.algo == "ipo":
-        from torch_lq.trainers.rpg import train_ipo
-
-        result = train_ipo(system, iterations=args.iterations or 10, K0=K0, Sigma0=Sigma0, progress=not args.json)
-    else:
-        from torch_lq.trainers.sbrpg import PAPER_SETTINGS, train_sbrpg
-
-        options = dict(PAPER_SETTINGS) if args.paper_settings else {}
-        options.update({k: v for k, v in dict(rollouts=args.rollouts, horizon=args.horizon, radius=args.radius,
-                                              lr_K=args.lr_K, lr_Sigma=args.lr_Sigma, estimator=args.estimator,
-                                              pullback=args.pullback).items() if v is not None})
-        result = train_sbrpg(system, budget=args.budget, K0=K0, Sigma0=Sigma0, seed=args.seed,
-                             progress=not args.json, **options)
+        options.update(PAPER_SETTINGS)
+    options.update({k: v for k, v in dict(iterations=args.iterations, lr_K=args.lr_K, lr_Sigma=args.lr_Sigma,
+                                          line_search=args.line_search or None, rollouts=args.rollouts,
+                                          horizon=args.horizon, radius=args.radius, estimator=args.estimator,
+                                          pullback=args.pullback).items() if v is not None})
+    result = train(system, args.algo, seed=args.seed, budget=args.budget if args.algo == "sbrpg" else None,
+                   K0=K0, Sigma0=Sigma0, options=options, progress=not args.json, out=args.out)
     wall = time.perf_counter() - start
-    if args.out:
-        _write_curve(Path(args.out) / f"{args.algo}_curve.csv", result.history)
     out = dict(K=result.K, Sigma=result.Sigma, cost=result.cost, optimal_cost=result.optimum.cost,
-               relative_error=result.relative_error, iterations=len(result.history) - 1, wall_s=wall)
+               relative_error=result.relative_error, iterations=result.iterations, wall_s=wall)
     if args.algo == "sbrpg":
         out["env_steps"] = result.env_steps
     return out

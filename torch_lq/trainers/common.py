@@ -9,7 +9,8 @@ from torch_lq import exact
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
-__all__ = ["initial_policy", "TrainResult", "progress_row", "log_metrics", "HISTORY_COLUMNS"]
+__all__ = ["initial_policy", "TrainResult", "progress_row", "log_metrics", "HISTORY_COLUMNS", "check_seed",
+           "judge_admissible"]
 
 #: The columns of every history row (and of the CSV files written from it).
 HISTORY_COLUMNS = ("iteration", "env_steps", "cost", "abs_error", "rel_error", "K_error", "Sigma_error",
@@ -22,6 +23,8 @@ class TrainResult:
 
     ``history[i]`` has the keys of :data:`HISTORY_COLUMNS`; row 0 is the initial policy.
     ``env_steps`` counts environment transitions (zero for the model-based methods).
+    ``admissible``: the returned policy judged exactly after the run (:func:`judge_admissible`; None
+    until judged, for reporting only).  ``iterations``: the updates taken (rows after row 0).
     """
 
     K: torch.Tensor
@@ -30,6 +33,11 @@ class TrainResult:
     env_steps: int = 0
     wall_s: float = 0.0
     optimum: exact.RiccatiSolution | None = None
+    admissible: bool | None = None
+
+    @property
+    def iterations(self) -> int:
+        return len(self.history) - 1
 
     @property
     def cost(self) -> float:
@@ -51,6 +59,31 @@ def progress_row(system: LQSystem, optimum: exact.RiccatiSolution, K: torch.Tens
                     rel_error=gap / abs(optimum.cost) if optimum.cost != 0 else float("inf"),
                     K_error=float(((K - optimum.K) ** 2).sum()), Sigma_error=float(((Sigma - optimum.Sigma) ** 2).sum()),
                     lr_K=float(lr_K), lr_Sigma=float(lr_Sigma))
+
+
+def judge_admissible(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor) -> bool:
+    """True iff K and Σ are finite, Σ is positive definite and ρ(γ𝓛_K) < 1 (docs/theory.md §2): the policy
+    is mean-square stabilising and its cost finite.  Exact (uses the model): for reporting after a run,
+    never to steer a model-free learner.  A radius that cannot be computed counts as not admissible."""
+    with torch.no_grad():
+        if not (bool(torch.isfinite(K).all()) and bool(torch.isfinite(Sigma).all())):
+            return False
+        if int(torch.linalg.cholesky_ex(Sigma)[1].max()) != 0:
+            return False
+        try:
+            rho = float(exact.spectral_radius(system, K))
+        except (exact.ConvergenceError, ArithmeticError):
+            return False
+        return rho < 1
+
+
+def check_seed(seed, name: str = "seed") -> int:
+    """A seed: an integer in [0, 2**63) (None, floats and bools refused, naming the parameter)."""
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(f"{name} must be an integer in [0, 2**63), got {seed!r} ({type(seed).__name__})")
+    if not 0 <= seed < 2 ** 63:
+        raise ValueError(f"{name} must be an integer in [0, 2**63), got {seed}")
+    return seed
 
 
 def log_metrics(logger, metrics: dict, step: int) -> None:

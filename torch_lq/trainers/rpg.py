@@ -12,6 +12,7 @@ logger (e.g. ``CSVLogger``), which receives every row and the loss diagnostics p
 """
 from __future__ import annotations
 
+import copy
 import math
 import time
 from typing import Callable
@@ -37,7 +38,7 @@ DEFAULT_LR = 0.5
 def train_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = DEFAULT_LR,
               lr_Sigma: float | None = DEFAULT_LR, K0=None, Sigma0=None, line_search: bool = False,
               optimum: exact.RiccatiSolution | None = None, logger=None, progress: bool = False,
-              seed: int = 0) -> TrainResult:
+              recorder=None) -> TrainResult:
     """Regularised policy gradient, paper eqs. (4)–(5): K ← K − η₁∇_K f S⁻¹, Σ ← Σ − η₂Σ∇_Σ fΣ.
 
     Args:
@@ -53,7 +54,8 @@ def train_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = D
         optimum: the Riccati optimum (default: ``exact.solve_riccati(system)``).
         logger: a ``torchrl.record.loggers`` Logger (anything with ``log_scalar(name, value, step)``).
         progress: show a tqdm bar.
-        seed: unused: RPG is deterministic (accepted so every trainer takes the same arguments).
+        recorder: a :class:`~torch_lq.trainers.recorder.Recorder` (keeps an output directory current,
+            resumes from its checkpoint); :func:`torch_lq.trainers.api.train` passes one.
 
     Raises:
         torch_lq.exact.UnstableGainError: K0 is not admissible, or (fixed rule) a step left the
@@ -67,7 +69,6 @@ def train_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = D
         >>> result.relative_error < 1e-9
         True
     """
-    del seed
     lr_K = DEFAULT_LR if lr_K is None else lr_K
     lr_Sigma = DEFAULT_LR if lr_Sigma is None else lr_Sigma
     policy = initial_policy(system, K0, Sigma0)
@@ -98,12 +99,14 @@ def train_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = D
         metrics["rejected_steps"] = float(rejected)
         return metrics, scale * lr_K, scale * lr_Sigma
 
-    return _train(system, policy, optimum, iterations, update, logger, progress, "rpg",
+    return _train(system, policy, optimizer, optimum, iterations, update, logger, progress, "rpg", recorder,
+                  first_lrs=(lr_K, lr_Sigma),
                   diverged="the step left the admissible set (f = +inf); use smaller step sizes or line_search=True")
 
 
 def train_ipo(system: LQSystem, *, iterations: int = 10, K0=None, Sigma0=None,
-              optimum: exact.RiccatiSolution | None = None, logger=None, progress: bool = False) -> TrainResult:
+              optimum: exact.RiccatiSolution | None = None, logger=None, progress: bool = False,
+              recorder=None) -> TrainResult:
     """Policy iteration (IPO): K ← γM_K⁻¹BᵀP_K A, Σ ← (τ/2)M_K⁻¹, as :class:`IPOLoss` + SGD(lr=1).
 
     Converges quadratically from any admissible K0 (default K = 0; Σ0, default 0.5·I, only
@@ -133,21 +136,35 @@ def train_ipo(system: LQSystem, *, iterations: int = 10, K0=None, Sigma0=None,
                                                     "optimality_gap")}
         return metrics, 1.0, 1.0
 
-    return _train(system, policy, optimum, iterations, update, logger, progress, "ipo",
-                  diverged="policy iteration produced an inadmissible gain")
+    return _train(system, policy, optimizer, optimum, iterations, update, logger, progress, "ipo", recorder,
+                  first_lrs=(1.0, 1.0), diverged="policy iteration produced an inadmissible gain")
 
 
-def _train(system: LQSystem, policy: GaussianLinearPolicy, optimum: exact.RiccatiSolution, iterations: int,
-           update: Callable[[int], tuple[dict, float, float]], logger, progress: bool, name: str,
-           diverged: str) -> TrainResult:
-    """The shared loop: row 0, then ``iterations`` calls of ``update`` with a row (and log entry) each."""
+def _train(system: LQSystem, policy: GaussianLinearPolicy, optimizer: torch.optim.Optimizer,
+           optimum: exact.RiccatiSolution, iterations: int, update: Callable[[int], tuple[dict, float, float]],
+           logger, progress: bool, name: str, recorder, *, first_lrs: tuple[float, float], diverged: str) -> TrainResult:
+    """The shared loop: row 0 (with the step sizes of the first update), then ``iterations`` calls of
+    ``update`` with a row (and log entry) each; with a ``recorder``, every row recorded, a checkpoint
+    offered after each iteration, and a resumed run continued from the recorder's state."""
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
         raise ValueError(f"iterations must be a non-negative integer, got {iterations!r}")
     start = time.perf_counter()
-    history = [_row(system, optimum, policy, 0)]
-    log_metrics(logger, history[0], 0)
-    with tqdm.tqdm(total=iterations, desc=name, disable=not progress) as bar:
-        for iteration in range(1, iterations + 1):
+    if recorder is not None and recorder.state is not None:
+        policy.load_state_dict(recorder.state["policy"])
+        optimizer.load_state_dict(recorder.state["optimizer"])
+        history = [dict(row) for row in recorder.history]
+    else:
+        history = [_row(system, optimum, policy, 0, lr_K=first_lrs[0], lr_Sigma=first_lrs[1])]
+        log_metrics(logger, history[0], 0)
+        if recorder is not None:
+            recorder.record(history[0])
+
+    def state() -> dict:
+        return dict(policy={k: v.detach().clone() for k, v in policy.state_dict().items()},
+                    optimizer=copy.deepcopy(optimizer.state_dict()), iteration=len(history) - 1)
+
+    with tqdm.tqdm(total=iterations, initial=len(history) - 1, desc=name, disable=not progress) as bar:
+        for iteration in range(len(history), iterations + 1):
             metrics, lr_K, lr_Sigma = update(iteration)
             row = _row(system, optimum, policy, iteration, lr_K=lr_K, lr_Sigma=lr_Sigma)
             if not math.isfinite(row["cost"]):
@@ -156,6 +173,9 @@ def _train(system: LQSystem, policy: GaussianLinearPolicy, optimum: exact.Riccat
             log_metrics(logger, {**row, **{f"loss/{key}": value for key, value in metrics.items()}}, iteration)
             bar.update(1)
             bar.set_postfix(rel_error=f"{row['rel_error']:.3e}")
+            if recorder is not None:
+                recorder.record(row)
+                recorder.tick(state)
     return TrainResult(K=policy.K.detach().clone(), Sigma=policy.Sigma.detach().clone(), history=history,
                        env_steps=0, wall_s=time.perf_counter() - start, optimum=optimum)
 

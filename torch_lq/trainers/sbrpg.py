@@ -338,7 +338,7 @@ DEFAULTS = {name: p.default for name, p in inspect.signature(SBRPGTrainer.__init
 def train_sbrpg(system: LQSystem, *, budget: int = 1_000_000, rollouts: int = 100, horizon: int | None = None,
                 radius=None, estimator: str = "two_point", pullback: str = "cholesky", K0=None, Sigma0=None,
                 seed: int = 0, progress: bool = False, logger=None, optimum: exact.RiccatiSolution | None = None,
-                **settings) -> TrainResult:
+                recorder=None, **settings) -> TrainResult:
     """Train with SB-RPG until the environment-step ``budget`` allows no further iteration.
 
     Args:
@@ -349,6 +349,8 @@ def train_sbrpg(system: LQSystem, *, budget: int = 1_000_000, rollouts: int = 10
         logger: a ``torchrl.record.loggers`` Logger (anything with ``log_scalar(name, value, step)``);
             it receives each row and the loss diagnostics, with the environment steps as step.
         optimum: the Riccati optimum for the rows (default ``exact.solve_riccati(system)``).
+        recorder: a :class:`~torch_lq.trainers.recorder.Recorder` (keeps an output directory current,
+            resumes from its checkpoint); :func:`torch_lq.trainers.api.train` passes one.
         **settings: the other keyword arguments of :class:`SBRPGTrainer` (``step_rule``, ``lr_K``,
             ``lr_Sigma``, ``decay``, ``decay_start``, ``averaging``, ``curvature_ema``,
             ``probe_rollouts``, ``max_increase``, ``max_retries``, ``control_variates``; defaults in
@@ -370,15 +372,26 @@ def train_sbrpg(system: LQSystem, *, budget: int = 1_000_000, rollouts: int = 10
     trainer = SBRPGTrainer(system, budget=budget, rollouts=rollouts, horizon=horizon, radius=radius,
                            estimator=estimator, pullback=pullback, K0=K0, Sigma0=Sigma0, seed=seed, **settings)
     optimum = exact.solve_riccati(system) if optimum is None else optimum
-    history = [_row(trainer, optimum, start=start)]
-    log_metrics(logger, history[0], 0)
-    with tqdm.tqdm(total=trainer.budget, desc="sbrpg", unit="step", disable=not progress) as bar:
+    if recorder is not None and recorder.state is not None:
+        trainer.load_state_dict(recorder.state)
+        history = [dict(row) for row in recorder.history]
+    else:
+        first = (trainer.lr_K, trainer.lr_Sigma) if trainer.step_rule == "fixed" else (math.nan, math.nan)
+        history = [_row(trainer, optimum, dict(lr_K=first[0], lr_Sigma=first[1]), start=start)]
+        log_metrics(logger, history[0], 0)
+        if recorder is not None:
+            recorder.record(history[0])
+    with tqdm.tqdm(total=trainer.budget, initial=trainer.env_steps, desc="sbrpg", unit="step",
+                   disable=not progress) as bar:
         while (metrics := trainer.step()) is not None:
             row = _row(trainer, optimum, metrics, start=start)
             history.append(row)
             log_metrics(logger, {**row, **{f"loss/{key}": value for key, value in metrics.items()}}, row["env_steps"])
             bar.update(row["env_steps"] - bar.n)
             bar.set_postfix(rel_error=f"{row['rel_error']:.3e}")
+            if recorder is not None:
+                recorder.record(row)
+                recorder.tick(trainer.state_dict)
     K, Sigma = trainer.averaged_parameters()
     return TrainResult(K=K, Sigma=Sigma, history=history, env_steps=trainer.env_steps,
                        wall_s=time.perf_counter() - start, optimum=optimum)

@@ -1,0 +1,186 @@
+"""The training API: one registry of algorithms and one :func:`train` that the CLI, the sweep runner
+and every new algorithm use.
+
+Contract (read this if you add an algorithm or drive training from code)
+--------------------------------------------------------------------------
+**Registry.**  :data:`ALGORITHMS` maps a name (``"rpg"``, ``"ipo"``, ``"sbrpg"``, and whatever is
+registered later) to an :class:`Algorithm`: ``name``, ``trainer`` (the function), ``options`` (the
+keyword arguments it accepts besides the common ones), ``takes_budget`` (its run length is a budget
+of environment steps), ``takes_seed`` (it draws random numbers), ``resumable`` (it drives a
+:class:`~torch_lq.trainers.recorder.Recorder`, so ``out`` is kept current and ``resume`` works) and a
+one-line ``description`` (the CLI's help).  Add one with :func:`register_algorithm`, from the module
+that defines the trainer or here; the CLI's ``--algo`` choices are ``sorted(ALGORITHMS)``.
+
+**Trainer function.**  ``trainer(system, *, K0, Sigma0, progress, [seed], [budget], [recorder],
+**options) -> TrainResult``: ``seed`` is passed iff ``takes_seed``, ``budget`` iff ``takes_budget``
+(``None`` means the trainer's own default), ``recorder`` iff ``resumable``.  It must
+
+- take every random draw from generators seeded from ``seed``;
+- validate its options itself (ValueError/TypeError naming the option and what was expected);
+- raise the named exceptions of :mod:`torch_lq.errors` for numerical trouble, never return NaN
+  silently; a learner whose policy is not trustworthy either returns the best iterate it has reason
+  to trust or raises (model-free learners decide from rollouts only, never from :mod:`torch_lq.exact`);
+- return a :class:`~torch_lq.trainers.common.TrainResult` with one history row per iteration (row 0
+  the initial policy), keys :data:`~torch_lq.trainers.common.HISTORY_COLUMNS` (``K_error`` and
+  ``Sigma_error`` are squared Frobenius distances to the optimum; ``lr_K``/``lr_Sigma`` of row 0 are
+  the step sizes the first update will use, or NaN where not known before the update, which the CSV
+  writes as an empty cell), ``env_steps`` and ``optimum``;
+- if ``resumable``: call ``recorder.record(row)`` for every history row (row 0 included) and
+  ``recorder.tick(state)`` once per completed iteration with a zero-argument callable returning its
+  full state (``torch.save``-able with ``weights_only=True``: tensors, numbers, strings, lists, dicts;
+  every generator state included); at start, if ``recorder.state`` is not None, load it and continue
+  from there, so that the resumed run ends with the same result, bit for bit, as an uninterrupted one.
+
+**train().**  ``train(system, algo, *, seed=0, budget=None, K0=None, Sigma0=None, options=None,
+progress=False, out=None, resume=None)`` checks, before any work:
+
+- ``algo`` is registered (ValueError listing the registered names);
+- ``seed`` is an integer in [0, 2**63) (None, floats, bools refused; ValueError/TypeError naming ``seed``);
+- ``budget`` is None, or a positive integer and the algorithm ``takes_budget`` (ValueError naming
+  ``budget`` and the algorithm otherwise);
+- every key of ``options`` is one the algorithm accepts (ValueError naming the option and the algorithm);
+- ``out`` (a directory: created if missing, refused if a file or not writable) and ``resume`` (a
+  directory holding a checkpoint written by an earlier ``train(..., out=...)`` whose settings — system,
+  algorithm, seed, budget, options, initial policy — all equal this call's; ValueError naming the first
+  difference).  ``out``/``resume`` on an algorithm that is not ``resumable``: ``out`` gets the curve at
+  the end only, ``resume`` is refused.
+
+It then runs the trainer, judges the returned policy *exactly* (``TrainResult.admissible``: K, Σ finite,
+Σ positive definite and ρ(γ𝓛_K) < 1, docs/theory.md §2; for reporting only, after the run) and, with
+``out``, leaves ``DIR/<algo>_curve.csv`` (HISTORY_COLUMNS, appended while it runs) and
+``DIR/checkpoint.pt`` (written atomically: temp file + ``os.replace``, every
+:data:`~torch_lq.trainers.recorder.CHECKPOINT_INTERVAL_S` seconds and at the end).
+
+Interruption: while :func:`train` runs in the main thread, SIGINT and SIGTERM make a resumable
+trainer stop at the end of its current iteration, write its checkpoint (with ``out``) and raise
+:class:`~torch_lq.trainers.recorder.TrainingInterrupted` (iteration, env steps, out directory).
+``train(..., out=DIR, resume=DIR)`` continues it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+from torch_lq.system import LQSystem
+from torch_lq.trainers.common import TrainResult, check_seed, judge_admissible
+from torch_lq.trainers.recorder import Recorder, interrupt_handlers
+
+__all__ = ["Algorithm", "ALGORITHMS", "register_algorithm", "train", "COMMON_ARGUMENTS"]
+
+#: Arguments every trainer takes (not ``options``).
+COMMON_ARGUMENTS = frozenset({"system", "K0", "Sigma0", "progress", "seed", "budget", "recorder"})
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One registered training algorithm (see the module docstring for the trainer's contract)."""
+
+    name: str
+    trainer: Callable[..., TrainResult]
+    options: frozenset[str]
+    takes_budget: bool
+    takes_seed: bool
+    resumable: bool
+    description: str = ""
+
+
+#: name -> :class:`Algorithm`; add to it with :func:`register_algorithm`.
+ALGORITHMS: dict[str, Algorithm] = {}
+
+
+def register_algorithm(name: str, trainer: Callable[..., TrainResult], *, options, takes_budget: bool,
+                       takes_seed: bool, resumable: bool = False, description: str = "") -> Algorithm:
+    """Register ``trainer`` under ``name`` (ValueError if the name is taken or an option is a common argument)."""
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"algorithm name must be an identifier string, got {name!r}")
+    if name in ALGORITHMS:
+        raise ValueError(f"algorithm {name!r} is already registered")
+    options = frozenset(options)
+    clash = sorted(options & COMMON_ARGUMENTS)
+    if clash:
+        raise ValueError(f"option {clash[0]!r} of algorithm {name!r} is a common argument of train(), not an option")
+    ALGORITHMS[name] = entry = Algorithm(name, trainer, options, bool(takes_budget), bool(takes_seed),
+                                         bool(resumable), description)
+    return entry
+
+
+def train(system: LQSystem, algo: str, *, seed: int = 0, budget: int | None = None, K0=None, Sigma0=None,
+          options: dict | None = None, progress: bool = False, out=None, resume=None) -> TrainResult:
+    """Run algorithm ``algo`` on ``system`` (contract and checks: the module docstring).
+
+    Raises:
+        ValueError, TypeError: a bad argument, an option that does not apply, a bad ``out``/``resume``.
+        torch_lq.errors.*: the trainer's numerical trouble (e.g. an inadmissible K0).
+        torch_lq.trainers.recorder.TrainingInterrupted: SIGINT/SIGTERM (checkpoint written with ``out``).
+
+    Examples:
+        >>> from torch_lq import LQSystem
+        >>> result = train(LQSystem.paper(), "ipo", options={"iterations": 5})
+        >>> result.admissible, result.iterations
+        (True, 5)
+    """
+    entry = _algorithm(algo)
+    if not isinstance(system, LQSystem):
+        raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
+    check_seed(seed)
+    options = _check_options(entry, options)
+    if budget is not None:
+        if not entry.takes_budget:
+            raise ValueError(f"budget does not apply to algorithm {algo!r} (it runs for a number of iterations)")
+        if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
+            raise ValueError(f"budget must be a positive integer number of environment steps, got {budget!r}")
+    if resume is not None and not entry.resumable:
+        raise ValueError(f"resume does not apply to algorithm {algo!r}: it does not write checkpoints")
+    settings = dict(system=system.to_dict(), algo=algo, seed=seed if entry.takes_seed else None, budget=budget,
+                    options=options, K0=K0, Sigma0=Sigma0)
+    recorder = Recorder(out, algo, settings, resume=resume)
+    kwargs = dict(K0=K0, Sigma0=Sigma0, progress=progress, **options)
+    if entry.takes_seed:
+        kwargs["seed"] = seed
+    if entry.takes_budget and budget is not None:
+        kwargs["budget"] = budget
+    with interrupt_handlers(recorder, graceful=entry.resumable):
+        if entry.resumable:
+            result = entry.trainer(system, recorder=recorder, **kwargs)
+        else:
+            result = entry.trainer(system, **kwargs)
+            recorder.record_all(result.history)
+    result.admissible = judge_admissible(system, result.K, result.Sigma)
+    recorder.finish()
+    return result
+
+
+def _algorithm(algo) -> Algorithm:
+    if algo not in ALGORITHMS:
+        raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
+    return ALGORITHMS[algo]
+
+
+def _check_options(entry: Algorithm, options) -> dict:
+    if options is None:
+        return {}
+    if not isinstance(options, dict):
+        raise TypeError(f"options must be a dict of keyword arguments, got {type(options).__name__}")
+    for key in options:
+        if key not in entry.options:
+            raise ValueError(f"option {key!r} does not apply to algorithm {entry.name!r} "
+                             f"(it accepts: {', '.join(sorted(entry.options)) or 'none'})")
+    return dict(options)
+
+
+def _register_builtins() -> None:
+    from torch_lq.trainers.rpg import train_ipo, train_rpg
+    from torch_lq.trainers.sbrpg import DEFAULTS, train_sbrpg
+
+    register_algorithm("rpg", train_rpg, options={"iterations", "lr_K", "lr_Sigma", "line_search"},
+                       takes_budget=False, takes_seed=False, resumable=True,
+                       description="regularised policy gradient on the exact gradients (model-based)")
+    register_algorithm("ipo", train_ipo, options={"iterations"}, takes_budget=False, takes_seed=False,
+                       resumable=True, description="policy iteration on the exact evaluation (model-based)")
+    register_algorithm("sbrpg", train_sbrpg,
+                       options={"rollouts", "horizon", "radius", "estimator", "pullback", *DEFAULTS} - {"budget"},
+                       takes_budget=True, takes_seed=True, resumable=True,
+                       description="sample-based RPG from rollouts only (model-free)")
+
+
+_register_builtins()

@@ -1,0 +1,219 @@
+"""Keeping a run's output directory current: the curve CSV, atomic checkpoints, resume, interruption.
+
+A :class:`Recorder` is what :func:`torch_lq.trainers.api.train` hands a resumable trainer.  The
+trainer calls :meth:`Recorder.record` for every history row and :meth:`Recorder.tick` after every
+completed iteration; the recorder
+
+- appends the row to ``DIR/<algo>_curve.csv`` (columns :data:`~torch_lq.trainers.common.HISTORY_COLUMNS`,
+  a NaN cell written empty) and flushes it;
+- writes ``DIR/checkpoint.pt`` = {format, settings, history, state} atomically (a temp file in DIR,
+  then ``os.replace``) at most every :data:`CHECKPOINT_INTERVAL_S` seconds, at the end, and when a
+  SIGINT/SIGTERM arrived (then raises :class:`TrainingInterrupted`);
+- on resume, loads the checkpoint as data (``torch.load(weights_only=True)``: nothing in the file can
+  execute), refuses it if its settings differ from this run's (ValueError naming the first
+  difference), rewrites the CSV from the checkpoint's rows (rows appended after the last checkpoint
+  are dropped: the resumed run recomputes them bit for bit) and gives the trainer ``state`` and
+  ``history`` to continue from.
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import os
+import signal
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from torch_lq.trainers.common import HISTORY_COLUMNS
+
+__all__ = ["Recorder", "TrainingInterrupted", "interrupt_handlers", "CHECKPOINT_INTERVAL_S", "CHECKPOINT_NAME"]
+
+#: Seconds between two periodic checkpoints.
+CHECKPOINT_INTERVAL_S = 5.0
+#: The checkpoint's file name inside the output directory.
+CHECKPOINT_NAME = "checkpoint.pt"
+_FORMAT = 1
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped a run at an iteration boundary (its checkpoint, if any, is written)."""
+
+    def __init__(self, iteration: int, env_steps: int, out: Path | None, signum: int) -> None:
+        self.iteration, self.env_steps, self.out, self.signum = iteration, env_steps, out, signum
+        where = f"resume with --resume {out}" if out is not None else "nothing was kept (no --out)"
+        super().__init__(f"interrupted at iteration {iteration}, {env_steps} env steps; {where}")
+
+
+class Recorder:
+    """The output directory of one run (None: rows are only counted) and the checkpoint to resume from."""
+
+    def __init__(self, out, algo: str, settings: dict, *, resume=None,
+                 interval_s: float = CHECKPOINT_INTERVAL_S) -> None:
+        self.algo, self.settings, self.interval_s = algo, settings, interval_s
+        self.out = _check_out(out if out is not None else resume)
+        self.state: dict | None = None
+        self.history: list[dict] = []
+        self.interrupted: int | None = None
+        self._state_fn: Callable[[], dict] | None = None
+        self._last_save = time.monotonic()
+        if resume is not None:
+            saved = load_checkpoint(Path(resume) / CHECKPOINT_NAME)
+            _compare(saved["settings"], settings, "")
+            self.state, self.history = saved["state"], list(saved["history"])
+        if self.out is not None:
+            self._rewrite_csv()
+
+    @property
+    def curve_path(self) -> Path | None:
+        return None if self.out is None else self.out / f"{self.algo}_curve.csv"
+
+    @property
+    def checkpoint_path(self) -> Path | None:
+        return None if self.out is None else self.out / CHECKPOINT_NAME
+
+    # ------------------------------------------------------------------ called by the trainer
+    def record(self, row: dict) -> None:
+        """Keep one history row and append it to the CSV."""
+        self.history.append(dict(row))
+        if self.out is not None:
+            with self.curve_path.open("a", newline="") as fh:
+                _writer(fh).writerow(_csv_row(row))
+
+    def tick(self, state_fn: Callable[[], dict]) -> None:
+        """After a completed iteration: checkpoint if due; on a pending signal, checkpoint and raise."""
+        self._state_fn = state_fn
+        if self.interrupted is not None:
+            self.save()
+            last = self.history[-1] if self.history else {}
+            raise TrainingInterrupted(int(last.get("iteration", 0)), int(last.get("env_steps", 0)), self.out,
+                                      self.interrupted)
+        if self.out is not None and time.monotonic() - self._last_save >= self.interval_s:
+            self.save()
+
+    # ------------------------------------------------------------------ called by train()
+    def record_all(self, history: list[dict]) -> None:
+        for row in history:
+            self.record(row)
+
+    def finish(self) -> None:
+        """The final checkpoint (a resume of a finished run returns its result at once)."""
+        self.save()
+
+    def save(self) -> None:
+        """Write the checkpoint atomically (nothing without an output directory or trainer state)."""
+        if self.out is None or self._state_fn is None:
+            return
+        data = dict(format=_FORMAT, settings=self.settings, history=self.history, state=self._state_fn())
+        fd, tmp = tempfile.mkstemp(prefix=".checkpoint-", suffix=".tmp", dir=self.out)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                torch.save(data, fh)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.checkpoint_path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+        self._last_save = time.monotonic()
+
+    def _rewrite_csv(self) -> None:
+        fd, tmp = tempfile.mkstemp(prefix=".curve-", suffix=".tmp", dir=self.out)
+        with os.fdopen(fd, "w", newline="") as fh:
+            writer = _writer(fh)
+            writer.writeheader()
+            writer.writerows(_csv_row(row) for row in self.history)
+        os.replace(tmp, self.curve_path)
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A checkpoint file as data (``weights_only=True``); ValueError if missing, unreadable or foreign."""
+    if not path.is_file():
+        raise ValueError(f"resume: no checkpoint {str(path)!r} (give the --out directory of an earlier run)")
+    try:
+        data = torch.load(path, weights_only=True)
+    except Exception as err:  # torch.load raises many types for a corrupt or unsafe file
+        raise ValueError(f"resume: {str(path)!r} is not a torch_lq checkpoint ({type(err).__name__}: "
+                         f"{str(err).splitlines()[0] if str(err) else ''})") from None
+    if not isinstance(data, dict) or data.get("format") != _FORMAT or not {"settings", "history", "state"} <= set(data):
+        raise ValueError(f"resume: {str(path)!r} is not a torch_lq checkpoint of format {_FORMAT}")
+    return data
+
+
+def _compare(saved, current, where: str) -> None:
+    """ValueError naming the first setting in which the checkpoint differs from this run."""
+    if isinstance(saved, dict) and isinstance(current, dict):
+        for key in list(current) + [k for k in saved if k not in current]:
+            if key not in saved or key not in current:
+                raise ValueError(f"resume: the checkpoint's setting {where + str(key)!r} "
+                                 f"{'is absent' if key not in saved else 'is set'} there but "
+                                 f"{'set' if key in current else 'absent'} here")
+            _compare(saved[key], current[key], f"{where}{key}.")
+        return
+    if isinstance(saved, torch.Tensor) or isinstance(current, torch.Tensor):
+        same = isinstance(saved, torch.Tensor) and isinstance(current, torch.Tensor) and \
+            saved.shape == current.shape and torch.equal(saved.cpu(), current.detach().cpu())
+    else:
+        same = type(saved) is type(current) and saved == current
+    if not same:
+        raise ValueError(f"resume: the checkpoint was written with {where[:-1] or 'settings'} = {_short(saved)}, "
+                         f"this command has {_short(current)}")
+
+
+def _short(value) -> str:
+    text = repr(value.tolist() if isinstance(value, torch.Tensor) else value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _check_out(out) -> Path | None:
+    """The output directory, created if missing; ValueError if it is a file or not writable."""
+    if out is None:
+        return None
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"out {str(path)!r} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as err:
+        raise ValueError(f"out {str(path)!r} is not a writable directory: {err.strerror or err}") from None
+    return path
+
+
+def _writer(fh) -> csv.DictWriter:
+    return csv.DictWriter(fh, fieldnames=HISTORY_COLUMNS, extrasaction="ignore")
+
+
+def _csv_row(row: dict) -> dict:
+    return {key: "" if isinstance(value, float) and math.isnan(value) else value for key, value in row.items()}
+
+
+@contextlib.contextmanager
+def interrupt_handlers(recorder: Recorder, *, graceful: bool = True):
+    """While inside: SIGINT/SIGTERM set ``recorder.interrupted`` (the trainer stops at its next
+    :meth:`Recorder.tick`); a second signal, or any signal when not ``graceful``, raises
+    :class:`TrainingInterrupted` at once.  Outside the main thread nothing is installed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        if graceful and recorder.interrupted is None:
+            recorder.interrupted = signum
+            return
+        last = recorder.history[-1] if recorder.history else {}
+        raise TrainingInterrupted(int(last.get("iteration", 0)), int(last.get("env_steps", 0)), None, signum)
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
