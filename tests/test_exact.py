@@ -1,6 +1,6 @@
 """Tests of torch_lq.exact: every closed form against a method that shares no code with it.
 
-References used: the paper's values (DESIGN.md §5); autograd and central finite differences of
+References used: the paper's values (docs/theory.md §5); autograd and central finite differences of
 f; the moment recursion written again here in numpy; a Kronecker-vectorised linear system for
 the truncated sums; scipy's DARE and Lyapunov solvers (and scipy's own DAREX benchmark table);
 a 60-digit Newton solve (mpmath) for the worst-conditioned benchmark.
@@ -35,7 +35,7 @@ def _load_darex():
 
 
 DAREX = _load_darex()
-# DESIGN.md §5; K* and Σ* are printed to 8 decimals there, P* and f* to full precision.
+# The paper's values; K* and Σ* are printed to 8 decimals there, P* and f* to full precision.
 P_REF = 0.6535535113050935
 F_REF = 1.0082251175556403
 K_REF = [0.02080271, 0.04261720, 0.06463807]
@@ -78,7 +78,7 @@ def _np(system: LQSystem):
 
 
 def _np_operator(system: LQSystem, K: np.ndarray):
-    """𝓛_K(X) = (A−BK)X(A−BK)ᵀ + Σ C_i X C_iᵀ + Σ D_j K X Kᵀ D_jᵀ, written from DESIGN.md §2."""
+    """𝓛_K(X) = (A−BK)X(A−BK)ᵀ + Σ C_i X C_iᵀ + Σ D_j K X Kᵀ D_jᵀ, written from docs/theory.md §2."""
     A, B, C, D, *_ = _np(system)
     AK = A - B @ K
 
@@ -154,7 +154,7 @@ class TestPaperReference:
         sol = exact.solve_riccati(paper, method=method)
         assert abs(float(sol.P) - P_REF) <= 1e-10
         assert abs(sol.cost - F_REF) <= 1e-10
-        # K*, Σ* are printed to 8 decimals in DESIGN.md: half a unit in the last place
+        # K*, Σ* are printed to 8 decimals: half a unit in the last place
         assert np.abs(sol.K.numpy().ravel() - K_REF).max() <= 5e-9
         assert np.abs(sol.Sigma.numpy() - SIGMA_REF).max() <= 5e-9
         assert sol.residual <= 1e-12
@@ -429,7 +429,7 @@ class TestAdmissibility:
         assert exact.is_admissible(noisy, K).tolist() == [True, False, True, True]
 
     def test_scalar_formula(self, paper):
-        """γV_K with V_K = A² + C² + Kᵀ(BᵀB + DDᵀ)K − 2ABK (DESIGN.md §2, scalar case)."""
+        """γV_K with V_K = A² + C² + Kᵀ(BᵀB + DDᵀ)K − 2ABK (docs/theory.md §2, scalar case)."""
         b = np.array([0.1, 0.2, 0.3])
         d = np.array([[0.05, 0.13, 0.12], [0.13, 0.07, 0.10], [0.12, 0.10, 0.03]])
         for k in ([0.0, 0.0, 0.0], [1.0, -2.0, 3.0], [5.0, 5.0, 5.0]):
@@ -488,7 +488,10 @@ class TestLargeStateDimension:
         """random() scales A, C so that ρ(γ𝓛_0) = target² exactly; the certificate (is_admissible)
         and Arnoldi (spectral_radius) must both get the side of 1 right at ρ = 1 ± 2e-4."""
         system = LQSystem.random(20, 6, generator=torch.Generator().manual_seed(20), state_noise=2, input_noise=1,
-                                 target_radius=target)
+                                 target_radius=min(target, 0.9999))
+        if target > 1:          # random() draws only stable systems; 𝓛_0 is homogeneous of degree 2 in (A, C)
+            s = target / 0.9999
+            system = system.replace(A=s * system.A, C=s * system.C)
         K = torch.zeros(6, 20, dtype=torch.float64)
         assert float(exact.spectral_radius(system, K)) == pytest.approx(target**2, rel=1e-9)
         assert bool(exact.is_admissible(system, K)) == (target < 1)

@@ -19,16 +19,43 @@ import torch
 
 from torch_lq.errors import ConvergenceError
 
-__all__ = ["KRONECKER_MAX_DIM", "effective_tol", "apply_factors", "operator_matrix", "operator_radius",
-           "is_stable_stack", "radius_text", "solve_stein", "smith", "trace"]
+__all__ = ["KRONECKER_MAX_DIM", "ROUNDING_FACTOR", "effective_tol", "rounding_tol", "fro_norm", "apply_factors",
+           "operator_matrix", "operator_radius", "is_stable_stack", "radius_text", "solve_stein", "stein_residual",
+           "smith", "trace"]
 
 #: Largest state dimension solved with the dense (Kronecker) operator; above it, doubling.
 KRONECKER_MAX_DIM = 16
+#: Rounding allowance of the residual checks, per term of inner dimension (see :func:`rounding_tol`).
+ROUNDING_FACTOR = 8
 
 
 def effective_tol(tol: float, dtype: torch.dtype) -> float:
-    """A requested relative tolerance, raised to what the dtype can reach (64 machine epsilons)."""
+    """A requested relative tolerance, raised to what the dtype can reach (64 machine epsilons:
+    a relative change below that is rounding noise for the iterations of this library)."""
     return max(float(tol), 64 * torch.finfo(dtype).eps)
+
+
+def rounding_tol(dtype: torch.dtype, size: int) -> float:
+    """``ROUNDING_FACTOR · size · ε``: the relative residual that rounding alone can leave in an
+    equation whose terms are sums of ``size`` products (docs/theory.md §5).
+
+    A product of matrices with inner dimension d is computed with an error at most d·u·|U||V|
+    (u = ε/2, Higham, *Accuracy and Stability*, Thm 3.5), and ‖|U||V|‖_F ≤ ‖U‖_F‖V‖_F; a triple
+    product and a sum of k terms add d·u and k·u more.  So evaluating the residual of an exact
+    solution rounded to the dtype leaves about (d + k + 2)·ε times the sum of the terms' norm
+    bounds; ``size`` = d + k and the factor 8 gives a margin of about 4 over that first-order
+    bound, which also covers the backward error of the dense and Smith solves (measured: at most
+    0.4·size·ε on the paper's system, the DAREX set and 30 random systems).
+    """
+    return ROUNDING_FACTOR * size * torch.finfo(dtype).eps
+
+
+def fro_norm(X: torch.Tensor) -> torch.Tensor:
+    """‖X‖_F over the last two dimensions, without overflow for entries near the dtype's maximum
+    (computed as max|X| · ‖X / max|X|‖_F)."""
+    big = X.abs().amax(dim=(-2, -1))
+    safe = torch.where(big > 0, big, torch.ones_like(big))
+    return torch.linalg.vector_norm(X / safe[..., None, None], dim=(-2, -1)) * big
 
 
 def apply_factors(F: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
@@ -62,13 +89,27 @@ def operator_matrix(F: torch.Tensor) -> torch.Tensor:
 
 
 def _kron_solve(F: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
-    """X = Y + Σ_k F_k X F_kᵀ as one dense solve on the symmetric coordinates (Y symmetric)."""
+    """X = Y + Σ_k F_k X F_kᵀ as one dense solve on the symmetric coordinates (Y symmetric).
+
+    Raises:
+        ConvergenceError: the dense matrix I − Σ F_k⊗F_k is singular or not finite in the dtype.
+    """
     m = F.shape[-1]
     i, j, full = _sym_index(m, F.device)
     T = operator_matrix(F)
     lhs = torch.eye(T.shape[-1], dtype=T.dtype, device=T.device) - T
-    x = torch.linalg.solve(lhs, Y[..., i, j].unsqueeze(-1)).squeeze(-1)
+    try:
+        x = torch.linalg.solve(lhs, Y[..., i, j].unsqueeze(-1)).squeeze(-1)
+    except torch.linalg.LinAlgError as err:
+        raise ConvergenceError("generalised Lyapunov (Stein) solve, dense path: I − Σ F_k⊗F_k is singular "
+                               f"in {F.dtype} ({str(err).splitlines()[0]})") from None
     return x[..., full].unflatten(-1, (m, m))
+
+
+def _pow2_scale(F: torch.Tensor) -> torch.Tensor:
+    """A power of two near max|F| per stack (1 for a zero stack): F / s is exact and of order one."""
+    big = F.detach().abs().amax(dim=(-3, -2, -1))
+    return torch.where(big > 0, torch.exp2(torch.ceil(torch.log2(big))), torch.ones_like(big))
 
 
 def operator_radius(F: torch.Tensor, *, tol: float = 1e-10, max_dim: int = 400) -> torch.Tensor:
@@ -78,21 +119,35 @@ def operator_radius(F: torch.Tensor, *, tol: float = 1e-10, max_dim: int = 400) 
     symmetric matrices (its Perron root has a PSD eigenvector, so it lives there).  Otherwise
     Arnoldi on symmetric matrices until the Ritz residual of the dominant Ritz value is below
     ``tol`` times it (``max_dim`` Krylov vectors at most).
+
+    The operator is homogeneous of degree 2 in F, so ρ is computed for F/s (s a power of two
+    near max|F|) and multiplied by s²: entries up to the dtype's maximum give a finite ρ or +inf
+    (never NaN); a stack with non-finite entries has ρ = +inf.
     """
     with torch.no_grad():
         k, m = F.shape[-3], F.shape[-1]
+        finite = torch.isfinite(F).flatten(-3).all(-1)
+        scale = _pow2_scale(torch.where(finite[..., None, None, None], F, torch.zeros_like(F)))
+        F = torch.where(finite[..., None, None, None], F, torch.zeros_like(F)) / scale[..., None, None, None]
         if k == 1:
-            return torch.linalg.eigvals(F[..., 0, :, :]).abs().amax(-1) ** 2
-        if m <= KRONECKER_MAX_DIM:
-            return torch.linalg.eigvals(operator_matrix(F)).abs().amax(-1)
-        flat = F.reshape(-1, k, m, m)
-        rho = [_arnoldi_radius(f, tol=tol, max_dim=max_dim) for f in flat]
-        return torch.stack(rho).reshape(F.shape[:-3])
+            rho = torch.linalg.eigvals(F[..., 0, :, :]).abs().amax(-1) ** 2
+        elif m <= KRONECKER_MAX_DIM:
+            rho = torch.linalg.eigvals(operator_matrix(F)).abs().amax(-1)
+        else:
+            flat = F.reshape(-1, k, m, m)
+            rho = torch.stack([_arnoldi_radius(f, tol=tol, max_dim=max_dim) for f in flat]).reshape(F.shape[:-3])
+        return torch.where(finite, rho.to(scale.dtype) * scale ** 2, torch.full_like(scale, math.inf))
 
 
 def _arnoldi_radius(F: torch.Tensor, *, tol: float, max_dim: int) -> torch.Tensor:
     """Largest |eigenvalue| of X ↦ Σ F_k X F_kᵀ on symmetric m×m matrices, by Arnoldi from I
-    (classical Gram–Schmidt twice, no restarts; Ritz values checked at growing intervals)."""
+    (classical Gram–Schmidt twice, no restarts; Ritz values checked at growing intervals).
+
+    The Ritz values are checked after 10 vectors and then at intervals growing by a quarter
+    (at least 10): the dense eigenproblem of H costs O(j³) at size j, so checking every step would
+    cost O(dim⁴), while this schedule costs about as much as one final check and overshoots
+    convergence by at most a quarter of the vectors.  A β at 64 ε of ‖H‖ is a breakdown: the
+    Krylov space is invariant to rounding level and its Ritz values are eigenvalues."""
     m = F.shape[-1]
     dim = min(max_dim, m * (m + 1) // 2)
     tol = effective_tol(tol, F.dtype)
@@ -131,16 +186,23 @@ def _certify(F: torch.Tensor, *, max_iter: int = 200) -> bool | None:
     certifies T(X) ⪰ X, so ρ ≥ 1.  Returns None when neither happened in ``max_iter`` steps.
     """
     F0, N = F[0], F[1:]
-    if float(torch.linalg.eigvals(F0).abs().max()) >= 1:
+    if not bool(torch.isfinite(F).all()) or float(torch.linalg.eigvals(F0).abs().max()) >= 1:
         return False
     eye = torch.eye(F.shape[-1], dtype=F.dtype, device=F.device)
     tol = effective_tol(0.0, F.dtype)
     X = torch.zeros_like(eye)
     for _ in range(max_iter):
-        X_new = smith(F0, eye + apply_factors(N, X), tol=tol)
+        try:
+            X_new = smith(F0, eye + apply_factors(N, X), tol=tol)
+        except ConvergenceError:                    # overflow or ρ(F0) at 1: leave it to Arnoldi
+            return None
         step = torch.linalg.eigvalsh(apply_factors(N, X_new - X))
         X = X_new
-        if float(X.norm()) * 1e3 * tol > 0.5:      # too close to the boundary for the bound
+        # The eigenvalues of N(ΔX) are compared with 1/2 and 1, and each Smith solve leaves a
+        # relative error of about tol, i.e. tol·‖X‖ in N(ΔX).  Once 1000 times that error (a margin
+        # for its accumulation over up to max_iter sweeps) reaches the 1/2 gap, the bound is no
+        # longer trusted and Arnoldi decides (‖X‖ ≈ 1/(1 − ρ) grows at the boundary).
+        if not math.isfinite(float(X.norm())) or float(X.norm()) * 1e3 * tol > 0.5:
             return None
         if float(step.max()) <= 0.5:
             return True
@@ -169,13 +231,59 @@ def radius_text(F: torch.Tensor) -> str:
         return "(not computed)"
 
 
+def stein_residual(F: torch.Tensor, Y: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(‖X − Y − Σ_k F_k X F_kᵀ‖_F, ‖X‖_F + ‖Y‖_F + Σ_k ‖F_k‖_F² ‖X‖_F) per stack: the residual of
+    a Stein solve and the sum of its terms' norm bounds (the scale rounding is measured against)."""
+    with torch.no_grad():
+        res = fro_norm(X - Y - apply_factors(F, X))
+        nX = fro_norm(X)
+        return res, nX + fro_norm(Y) + (fro_norm(F) ** 2).sum(-1) * nX
+
+
 def solve_stein(F: torch.Tensor, Y: torch.Tensor, *, tol: float, max_iter: int) -> torch.Tensor:
-    """Solve X = Y + Σ_k F_k X F_kᵀ for X (F already scaled by √γ, Y symmetric).
+    """Solve X = Y + Σ_k F_k X F_kᵀ for X (F already scaled by √γ, Y symmetric), verified.
 
     m ≤ ``KRONECKER_MAX_DIM``: one dense solve.  Larger m: Smith doubling for the k = 0 factor
     inside a fixed point on the others (a regular splitting, which converges whenever the whole
     operator has spectral radius below one), started from the k = 0 solution.
+
+    Verification (docs/theory.md §5): every stack must satisfy
+
+        ‖X − Y − Σ_k F_k X F_kᵀ‖_F ≤ max(tol', 8(m + k)ε) · (‖X‖_F + ‖Y‖_F + Σ_k ‖F_k‖_F² ‖X‖_F),
+
+    tol' = ``effective_tol(tol)``, ε the dtype's machine epsilon and 8(m + k)ε the rounding
+    allowance of :func:`rounding_tol` (k products of inner dimension m).  A solve that misses it
+    gets one step of iterative refinement, X ← X + 𝒮(Y + ΣF_kXF_kᵀ − X) (exact in exact
+    arithmetic, differentiable), and is checked again.
+
+    Raises:
+        ConvergenceError: the solve, or its refinement, misses the tolerance, is not finite, or
+            meets a singular matrix; the message names the residual and the tolerance.
     """
+    X = _solve_stein(F, Y, tol=tol, max_iter=max_iter)
+    bound = max(effective_tol(tol, F.dtype), rounding_tol(F.dtype, F.shape[-1] + F.shape[-3]))
+    ratio = _stein_ratio(F, Y, X)
+    if ratio <= bound:
+        return X
+    X = X + _solve_stein(F, Y + apply_factors(F, X) - X, tol=tol, max_iter=max_iter)
+    X = (X + X.mT) / 2
+    refined = _stein_ratio(F, Y, X)
+    if refined <= bound:
+        return X
+    path = "dense" if F.shape[-1] <= KRONECKER_MAX_DIM else "Smith fixed point"
+    raise ConvergenceError(f"generalised Lyapunov (Stein) solve, {path} path: relative residual {refined:.3g} "
+                           f"exceeds the tolerance {bound:.3g} after one refinement step (before it: {ratio:.3g})")
+
+
+def _stein_ratio(F: torch.Tensor, Y: torch.Tensor, X: torch.Tensor) -> float:
+    """The largest residual / scale over the stacks (inf where anything is not finite)."""
+    res, scale = stein_residual(F, Y, X)
+    ratio = torch.where(scale > 0, res / scale, res)
+    ratio = torch.where(torch.isfinite(ratio) & torch.isfinite(scale), ratio, torch.full_like(ratio, math.inf))
+    return float(ratio.max()) if ratio.numel() else 0.0
+
+
+def _solve_stein(F: torch.Tensor, Y: torch.Tensor, *, tol: float, max_iter: int) -> torch.Tensor:
     m, k = F.shape[-1], F.shape[-3]
     if m <= KRONECKER_MAX_DIM:
         return _kron_solve(F, Y)

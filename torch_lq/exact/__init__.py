@@ -10,14 +10,14 @@ from torch_lq.errors import ConvergenceError, UnstableGainError
 from torch_lq.exact.evaluation import (PolicyEvaluation, control_curvature, cost, entropy_cost, evaluate_policy,
                                        gradient_K, gradient_Sigma, natural_gradients, noise_injection, q_value,
                                        state_covariance, value_matrix)
-from torch_lq.exact.operator import closed_loop_factors, is_admissible, spectral_radius
+from torch_lq.exact.operator import is_admissible, spectral_radius
 from torch_lq.exact.riccati import METHODS, RiccatiSolution, optimal_gain, riccati_map, riccati_residual, solve_riccati
 from torch_lq.exact.truncated import truncated_cost, truncated_state_covariance
 from torch_lq.linalg import KRONECKER_MAX_DIM, operator_radius
 
 __all__ = [
     "UnstableGainError", "ConvergenceError", "RiccatiSolution", "KRONECKER_MAX_DIM", "METHODS",
-    "closed_loop_factors", "operator_radius", "spectral_radius", "is_admissible",
+    "operator_radius", "spectral_radius", "is_admissible",
     "value_matrix", "control_curvature", "noise_injection", "state_covariance", "entropy_cost",
     "q_value", "cost", "gradient_K", "gradient_Sigma", "natural_gradients", "PolicyEvaluation", "evaluate_policy",
     "truncated_cost", "truncated_state_covariance", "riccati_map", "riccati_residual", "optimal_gain",

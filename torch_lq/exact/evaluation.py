@@ -25,7 +25,7 @@ def _value(system: LQSystem, K: torch.Tensor, F: torch.Tensor, tol: float = 1e-1
 
 
 def value_matrix(system: LQSystem, K: torch.Tensor, *, tol: float = 1e-14, max_iter: int = 10_000) -> torch.Tensor:
-    """P_K solving P = Q + KᵀRK + γ𝓛_K*(P) (the generalised Lyapunov equation of DESIGN.md §2).
+    """P_K solving P = Q + KᵀRK + γ𝓛_K*(P) (the generalised Lyapunov equation, docs/theory.md §3).
 
     Raises:
         UnstableGainError: K is not admissible.
@@ -167,7 +167,7 @@ def natural_gradients(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor) ->
 
 @dataclass(frozen=True)
 class PolicyEvaluation:
-    """Every closed form of DESIGN.md §2 at one policy (K, Σ), from one solve of each equation.
+    """Every closed form of docs/theory.md §3 at one policy (K, Σ), from one solve of each equation.
 
     ``P`` = P_K, ``M`` = M_K, ``S`` = S_{K,Σ}, ``E`` = E_K = M_K K − γBᵀP_K A, ``cost`` = f(K, Σ),
     ``grad_K`` = 2E_K S (∇_K f) and ``grad_Sigma`` = (M_K − (τ/2)Σ⁻¹)/(1 − γ) (∇_Σ f, symmetrised).

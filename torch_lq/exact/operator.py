@@ -19,7 +19,7 @@ from torch_lq.linalg import apply_factors, is_stable_stack, operator_radius, rad
 from torch_lq.system import LQSystem
 
 
-__all__ = ["closed_loop_factors", "spectral_radius", "is_admissible"]
+__all__ = ["spectral_radius", "is_admissible"]
 
 
 def _as_param(system: LQSystem, value, name: str, shape_tail: tuple[int, int]) -> torch.Tensor:
@@ -72,11 +72,6 @@ def scaled_factors(system: LQSystem, K: torch.Tensor) -> torch.Tensor:
     return factors(system, K) * math.sqrt(system.gamma)
 
 
-def closed_loop_factors(system: LQSystem, K: torch.Tensor) -> torch.Tensor:
-    """The factors F = (A − BK, C_i, D_j K) of 𝓛_K, stacked as [..., 1 + p + q, m, m]."""
-    return factors(system, as_gain(system, K))
-
-
 def require_admissible(F: torch.Tensor) -> None:
     ok = is_stable_stack(F)
     if not ok.all():
@@ -86,7 +81,8 @@ def require_admissible(F: torch.Tensor) -> None:
 
 
 def spectral_radius(system: LQSystem, K: torch.Tensor, *, max_iter: int = 400, tol: float = 1e-10) -> torch.Tensor:
-    """ρ(γ𝓛_K), batched over the leading dimensions of K (no gradient).
+    """ρ(γ𝓛_K), batched over the leading dimensions of K (no gradient); +inf (never NaN) where
+    the closed loop's entries are so large that ρ overflows the dtype.
 
     Exact (eigenvalues) without multiplicative noise or for m ≤ ``KRONECKER_MAX_DIM``; else
     Arnoldi with at most ``max_iter`` Krylov vectors and Ritz residual ≤ ``tol``·ρ (about 0.3 s
@@ -96,5 +92,6 @@ def spectral_radius(system: LQSystem, K: torch.Tensor, *, max_iter: int = 400, t
 
 
 def is_admissible(system: LQSystem, K: torch.Tensor) -> torch.Tensor:
-    """True where ρ(γ𝓛_K) < 1 (mean-square stability with discount), batched over K."""
+    """True where ρ(γ𝓛_K) < 1 (mean-square stability with discount), batched over K; False where
+    ρ overflows the dtype (e.g. a gain with entries ≥ 1e155)."""
     return is_stable_stack(scaled_factors(system, as_gain(system, K)))

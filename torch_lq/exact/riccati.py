@@ -7,10 +7,10 @@ from dataclasses import dataclass
 import torch
 
 from torch_lq.errors import ConvergenceError, UnstableGainError
-from torch_lq.exact.evaluation import _q, _value, control_curvature
+from torch_lq.exact.evaluation import _value, control_curvature
 from torch_lq.exact.operator import as_gain, require_admissible, scaled_factors
 from torch_lq import linalg
-from torch_lq.linalg import effective_tol, is_stable_stack, radius_text, trace
+from torch_lq.linalg import effective_tol, fro_norm, is_stable_stack, radius_text, rounding_tol, trace
 from torch_lq.system import LQSystem
 
 __all__ = ["METHODS", "RiccatiSolution", "optimal_gain", "riccati_map", "riccati_residual", "solve_riccati"]
@@ -24,10 +24,15 @@ _STALL = 1e-8
 
 @dataclass(frozen=True)
 class RiccatiSolution:
-    """The optimum of DESIGN.md §2: P*, K* = γM⁻¹BᵀP*A, Σ* = (τ/2)M⁻¹ and f* = f(K*, Σ*).
+    """The optimum of docs/theory.md §5: P*, K* = γM⁻¹BᵀP*A, Σ* = (τ/2)M⁻¹ and f* = f(K*, Σ*).
 
-    ``residual`` is ‖P − Ric(P)‖_F / ‖P‖_F and ``iterations`` counts the method's outer
-    iterations (policy-iteration steps, value-iteration sweeps or doubling steps).
+    Every solution returned has been verified (docs/theory.md §5): ``residual`` is the
+    relative residual ‖P − Ric(P)‖_F / ‖P‖_F (Ric in the closed-loop form of
+    :func:`riccati_residual`) and ``tolerance`` the bound it met; a solution that misses its
+    bound is never returned.  ``iterations`` counts the method's outer iterations
+    (policy-iteration steps, value-iteration sweeps or doubling steps), ``refinements`` the
+    Newton (policy-iteration) steps that were needed after it to pass, and ``method`` names the
+    method that produced it ("auto" names the one that passed).
     """
 
     P: torch.Tensor
@@ -37,6 +42,14 @@ class RiccatiSolution:
     residual: float
     iterations: int
     method: str
+    tolerance: float
+    refinements: int
+
+
+#: Newton (policy-iteration) steps allowed to bring an unverified answer within its tolerance:
+#: from a gain that is admissible the error contracts quadratically, so a 50 % error takes about
+#: six steps; beyond that the answer is refused rather than polished further.
+_MAX_REFINEMENTS = 8
 
 
 def optimal_gain(system: LQSystem, P: torch.Tensor, BPA: torch.Tensor | None = None) -> torch.Tensor:
@@ -46,7 +59,7 @@ def optimal_gain(system: LQSystem, P: torch.Tensor, BPA: torch.Tensor | None = N
 
 
 def riccati_map(system: LQSystem, P: torch.Tensor) -> torch.Tensor:
-    """Ric(P) = Q + γAᵀPA + γΣC_iᵀPC_i − γ²AᵀPB M(P)⁻¹ BᵀPA (DESIGN.md §2, theorem 2.1)."""
+    """Ric(P) = Q + γAᵀPA + γΣC_iᵀPC_i − γ²AᵀPB M(P)⁻¹ BᵀPA (docs/theory.md §5, theorem 2.1)."""
     BPA = system.B.mT @ P @ system.A
     return _riccati_from_gain(system, P, BPA, optimal_gain(system, P, BPA))
 
@@ -60,9 +73,53 @@ def _riccati_from_gain(system: LQSystem, P: torch.Tensor, BPA: torch.Tensor, K: 
     return (out + out.mT) / 2
 
 
+def _closed_loop_terms(system: LQSystem, P: torch.Tensor, K: torch.Tensor) -> list[torch.Tensor]:
+    """The terms of Ric(P) = Q + KᵀRK + γ[(A−BK)ᵀP(A−BK) + ΣC_iᵀPC_i + ΣKᵀD_jᵀPD_jK] at the
+    greedy gain K = K(P) (completing the square; docs/theory.md §5).  Each term is PSD, so
+    there is no cancellation between them, and an error δK in K enters only as δKᵀMδK."""
+    g, AK = system.gamma, system.A - system.B @ K
+    terms = [system.Q, K.mT @ system.R @ K, g * AK.mT @ P @ AK]
+    if system.C.shape[0]:
+        terms.append(g * (system.C.mT @ P.unsqueeze(-3) @ system.C).sum(-3))
+    if system.D.shape[0]:
+        DK = system.D @ K
+        terms.append(g * (DK.mT @ P.unsqueeze(-3) @ DK).sum(-3))
+    return terms
+
+
+def _verify(system: LQSystem, P: torch.Tensor, K: torch.Tensor) -> tuple[float, float]:
+    """(relative residual, rounding allowance) of P with its greedy gain K (docs/theory.md §5).
+
+    The residual is ‖P − Ric(P)‖_F / ‖P‖_F with Ric in the closed-loop form; the allowance is
+    what rounding alone leaves in it, 8(max(m, n) + k)ε · s(P) / ‖P‖_F with
+
+        s(P) = ‖Q‖ + ‖K‖²‖R‖ + ‖P‖ + γ‖P‖((‖A‖ + ‖B‖‖K‖)² + Σ‖C_i‖² + ‖K‖²Σ‖D_j‖²)
+
+    (Frobenius norms, k = 3 + p + q terms): the bound of each term's rounding error by the
+    product of its factors' norms (see :func:`torch_lq.linalg.rounding_tol`).  Both are +inf
+    where anything overflowed.
+    """
+    with torch.no_grad():
+        f = lambda X: float(fro_norm(X))  # noqa: E731
+        terms = _closed_loop_terms(system, P, K)
+        ric = sum(terms[1:], terms[0])
+        nP, nK, g = f(P), f(K), system.gamma
+        noise = sum(f(C) ** 2 for C in system.C) + nK ** 2 * sum(f(D) ** 2 for D in system.D)
+        scale = (f(system.Q) + nK ** 2 * f(system.R) + nP
+                 + g * nP * ((f(system.A) + f(system.B) * nK) ** 2 + noise))
+        residual = _ratio(fro_norm(P - (ric + ric.mT) / 2), torch.tensor(nP))
+        size = max(system.state_dim, system.action_dim) + 3 + system.C.shape[0] + system.D.shape[0]
+        allowance = rounding_tol(system.dtype, size) * scale / nP if nP > 0 else rounding_tol(system.dtype, size)
+    if not (math.isfinite(residual) and math.isfinite(allowance)):
+        return math.inf, math.inf
+    return residual, allowance
+
+
 def riccati_residual(system: LQSystem, P: torch.Tensor) -> float:
-    """‖P − Ric(P)‖_F / ‖P‖_F (the absolute residual where P = 0)."""
-    return _relative_change(P, riccati_map(system, P))
+    """‖P − Ric(P)‖_F / ‖P‖_F, Ric(P) in the closed-loop form at the greedy gain K(P) (the
+    absolute residual where P = 0; +inf where anything overflowed): the quantity that
+    :func:`solve_riccati` verifies (docs/theory.md §5)."""
+    return _verify(system, P, optimal_gain(system, P))[0]
 
 
 def _ratio(num: torch.Tensor, den: torch.Tensor) -> float:
@@ -166,7 +223,10 @@ def _policy_iteration(system: LQSystem, K: torch.Tensor, tol: float, max_iter: i
 def _initial_gain(system: LQSystem, K0, max_iter: int | None) -> torch.Tensor:
     """An admissible gain to start policy iteration: ``K0`` (checked), else 0 if admissible, else
     the gain of a loose doubling solve with Q + δI (δ = 1e-3 max(‖Q‖, ‖R‖)): a positive definite
-    state cost makes that gain stabilising even where Q does not see an unstable mode."""
+    state cost makes that gain stabilising even where Q does not see an unstable mode.  The 1e-3
+    keeps the ridge small against the costs (so the gain is near the optimum and policy iteration
+    needs few steps) yet far above rounding (so it sees every mode); the 1e-8 solve is loose
+    because only the admissibility of the gain matters."""
     if K0 is not None:
         K0 = as_gain(system, K0)
         require_admissible(scaled_factors(system, K0))
@@ -183,56 +243,158 @@ def _initial_gain(system: LQSystem, K0, max_iter: int | None) -> torch.Tensor:
     return K0
 
 
-def _auto_method(system: LQSystem) -> str:
-    """The fastest method measured (benchmarks/bench_exact.py): one doubling solve without
-    multiplicative noise; with it, policy iteration on the dense path, doubling above."""
+def _auto_methods(system: LQSystem, K0) -> list[str]:
+    """The order in which "auto" tries the methods: first the fastest measured
+    (benchmarks/bench_exact.py) — one doubling solve without multiplicative noise, with it policy
+    iteration on the dense path and doubling above, policy iteration whenever a K0 is given —
+    then the others, value iteration (slowest) last."""
     noisy = system.C.shape[0] + system.D.shape[0] > 0
-    return "policy_iteration" if noisy and system.state_dim <= linalg.KRONECKER_MAX_DIM else "doubling"
+    dense_noisy = noisy and system.state_dim <= linalg.KRONECKER_MAX_DIM
+    first = "policy_iteration" if K0 is not None or dense_noisy else "doubling"
+    return [first] + [m for m in ("policy_iteration", "doubling", "value_iteration") if m != first]
 
 
 def solve_riccati(system: LQSystem, *, method: str = "auto", K0: torch.Tensor | None = None,
                   tol: float = 1e-13, max_iter: int | None = None) -> RiccatiSolution:
-    """Solve the generalised Riccati equation P = Ric(P) and return the optimum (DESIGN.md §2).
+    """Solve the generalised Riccati equation P = Ric(P) and return the verified optimum
+    (docs/theory.md §5).
+
+    Verification (docs/theory.md §5): the answer P of a method, with its greedy gain K, must
+    satisfy
+
+        ‖P − Ric(P)‖_F / ‖P‖_F ≤ max(tol', 8(max(m, n) + 3 + p + q)·ε · s(P) / ‖P‖_F),
+        s(P) = ‖Q‖ + ‖K‖²‖R‖ + ‖P‖ + γ‖P‖((‖A‖ + ‖B‖‖K‖)² + Σ‖C_i‖² + ‖K‖²Σ‖D_j‖²),
+
+    where Ric is evaluated in its closed-loop form (a sum of PSD terms, see
+    :func:`riccati_residual`), tol' is ``tol`` raised to 64 machine epsilons, ε is the machine
+    epsilon of the system's dtype and the second bound is what rounding alone can leave (each
+    term's error is at most its inner dimension times ε times the product of its factors'
+    norms; the factor 8 is a margin of about 4, see :func:`torch_lq.linalg.rounding_tol`).  An
+    answer that misses it is refined by at most 8 Newton (policy-iteration, Hewer–Kleinman) steps
+    from its gain; if it still misses, the method has failed.  The costs are first scaled by a
+    power of two near max(‖Q‖, ‖R‖) (exact; P* is homogeneous of degree one in (Q, R)), so huge or
+    tiny costs do not overflow.
 
     Args:
         system: the LQ system.
         method: ``"policy_iteration"`` (Hewer/Kleinman = IPO, quadratic convergence),
             ``"value_iteration"`` (P ← Ric(P) from P = 0, what the paper used),
             ``"doubling"`` (structure-preserving doubling, inside a fixed point on the noise
-            terms when there are any) or ``"auto"`` (the default: doubling without
-            multiplicative noise or for m > ``KRONECKER_MAX_DIM``, else policy iteration).
-            The solution's ``method`` names the one that ran.
-        K0: admissible initial gain for policy iteration ("auto" with a K0 runs policy iteration;
-            the other methods ignore it).
+            terms when there are any) or ``"auto"`` (the default: tries the methods in the order
+            of :func:`_auto_methods` until one passes verification).  The solution's ``method``
+            names the one that passed.
+        K0: admissible initial gain for policy iteration ("auto" with a K0 starts with policy
+            iteration; the other methods ignore it).
             Default: K = 0 when admissible, else the gain of a loose doubling solve.
-        tol: relative change of P at which an iteration stops (raised to 64 machine epsilons
-            of the system's dtype; an iteration that stalls at rounding level below 1e-8 also stops).
+        tol: relative change of P at which an iteration stops, and the residual it must reach
+            (raised to 64 machine epsilons of the system's dtype and to the rounding allowance;
+            an iteration that stalls at rounding level below 1e-8 also stops).
         max_iter: iteration cap (defaults: 50, 100 000, 10 000 fixed-point sweeps).
 
     Raises:
         UnstableGainError: ``K0`` is not admissible, or the solution's gain is not (value
             iteration and doubling start from P = 0 and can end at a non-stabilising solution
-            when Q does not see an unstable mode; "auto" then falls back to policy iteration).
-        ConvergenceError: the method did not reach ``tol`` within ``max_iter``.
+            when Q does not see an unstable mode; "auto" then goes on to policy iteration), or
+            every method "auto" tried ended so.
+        ConvergenceError: the method did not reach ``tol`` within ``max_iter``, its answer
+            failed verification after refinement, an iterate overflowed or a linear solve met a
+            singular matrix in the dtype ("auto": every method failed; the message names each
+            one's residual and tolerance), or τ > 0 and M(P*) is too ill-conditioned for Σ* and
+            f* to be computed in the dtype.
 
     Examples:
         >>> sol = solve_riccati(LQSystem.paper())
-        >>> round(float(sol.P), 10), round(sol.cost, 10)
-        (0.6535535113, 1.0082251176)
+        >>> round(float(sol.P), 10), round(sol.cost, 10), sol.residual <= sol.tolerance
+        (0.6535535113, 1.0082251176, True)
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
     tol = effective_tol(tol, system.dtype)
+    scaled, scale = _normalised(system)
     if method != "auto":
-        return _solution(system, *_run(system, method, K0, tol, max_iter), method)
-    method = "policy_iteration" if K0 is not None else _auto_method(system)
+        return _solution(system, scaled, scale, *_verified(scaled, method, K0, tol, max_iter), method)
+    failures = []
+    for name in _auto_methods(system, K0):
+        try:
+            found = _verified(scaled, name, K0, tol, max_iter)
+        except (ConvergenceError, UnstableGainError) as err:
+            if name == "policy_iteration" and K0 is not None and isinstance(err, UnstableGainError):
+                raise                                   # the caller's K0 is not admissible
+            failures.append((name, err))
+            continue
+        return _solution(system, scaled, scale, *found, name)
+    summary = "; ".join(str(err) if str(err).startswith(name) else f"{name}: {err}" for name, err in failures)
+    if all(isinstance(err, UnstableGainError) for _, err in failures):
+        raise UnstableGainError(f"no Riccati method found a stabilising solution: {summary}")
+    raise ConvergenceError(f"no Riccati method passed verification: {summary}")
+
+
+def _normalised(system: LQSystem) -> tuple[LQSystem, float]:
+    """The system with Q, R divided by a power of two s near max(max|Q|, max|R|), and s.
+
+    Exact in binary arithmetic, and P*(Q/s, R/s) = P*/s with K* unchanged (docs/theory.md §5),
+    so the solvers work on costs of order one whatever their magnitude.
+    """
+    big = max(float(system.Q.abs().max()), float(system.R.abs().max()))
+    scale = 2.0 ** round(math.log2(big))
+    if scale == 1.0:
+        return system, 1.0
     try:
-        return _solution(system, *_run(system, method, K0, tol, max_iter), method)
-    except UnstableGainError:
-        if method == "policy_iteration":
-            raise
-    # doubling from P = 0 found a non-stabilising solution (Q blind to an unstable mode)
-    return _solution(system, *_run(system, "policy_iteration", None, tol, max_iter), "policy_iteration")
+        return system.replace(Q=system.Q / scale, R=system.R / scale), scale
+    except ValueError as err:                           # an entry under- or overflowed
+        raise ConvergenceError(f"the costs Q, R cannot be scaled to order one in {system.dtype} "
+                               f"(max entry {big:.3g}): {err}") from None
+
+
+def _verified(system: LQSystem, method: str, K0, tol: float, max_iter: int | None):
+    """Run ``method``, check its admissibility and residual, refine by Newton steps if needed.
+
+    Returns (P, K, iterations, residual, tolerance, refinements).
+    """
+    P, iterations = _guarded(lambda: _run(system, method, K0, tol, max_iter), method, system.dtype)
+    K = _guarded(lambda: optimal_gain(system, P), method, system.dtype)
+    residual, allowance = _verify(system, P, K)
+    F = scaled_factors(system, K)
+    if not bool(is_stable_stack(F)):
+        if residual > max(tol, allowance):
+            raise ConvergenceError(f"{method}: relative Riccati residual {residual:.3g} exceeds the tolerance "
+                                   f"{max(tol, allowance):.3g} and the gain of that answer is not admissible "
+                                   f"(spectral radius {radius_text(F)} ≥ 1), so Newton refinement cannot start")
+        raise UnstableGainError(f"{method} converged to a P whose gain is not admissible (spectral radius "
+                                f"{radius_text(F)} ≥ 1): from P = 0 it finds a non-stabilising solution "
+                                "where Q does not see an unstable mode; policy iteration from an admissible "
+                                "gain finds the stabilising one")
+    before, refinements = residual, 0
+    while residual > max(tol, allowance) and refinements < _MAX_REFINEMENTS:
+        P_new = _guarded(lambda: _value(system, K, scaled_factors(system, K)), method, system.dtype)
+        K_new = _guarded(lambda: optimal_gain(system, P_new), method, system.dtype)
+        refinements += 1
+        new_residual, new_allowance = _verify(system, P_new, K_new)
+        if not new_residual < residual:                # no longer improving: refinement is done
+            break
+        P, K, residual, allowance = P_new, K_new, new_residual, new_allowance
+    tolerance = max(tol, allowance)
+    if not residual <= tolerance:
+        raise ConvergenceError(f"{method}: relative Riccati residual {residual:.3g} exceeds the tolerance "
+                               f"{tolerance:.3g} after {refinements} Newton refinement step(s) "
+                               f"(residual before refinement {before:.3g})")
+    if refinements and not bool(is_stable_stack(scaled_factors(system, K))):
+        raise UnstableGainError(f"{method}: the refined gain is not admissible")
+    return P, K, iterations, residual, tolerance, refinements
+
+
+def _guarded(compute, method: str, dtype: torch.dtype):
+    """``compute()``, with a singular or non-finite linear solve reported as ConvergenceError."""
+    try:
+        out = compute()
+    except torch.linalg.LinAlgError as err:
+        raise ConvergenceError(f"{method}: a linear solve met a matrix that is singular in {dtype} "
+                               f"({str(err).splitlines()[0]}): the data are too ill-scaled") from None
+    first = out[0] if isinstance(out, tuple) else out
+    if not bool(torch.isfinite(first).all()):
+        raise ConvergenceError(f"{method}: the iterate overflowed {dtype} (not finite): the data are too "
+                               "ill-scaled, or the system is not mean-square stabilisable")
+    return out
 
 
 def _run(system: LQSystem, method: str, K0, tol: float, max_iter: int | None) -> tuple[torch.Tensor, int]:
@@ -243,24 +405,41 @@ def _run(system: LQSystem, method: str, K0, tol: float, max_iter: int | None) ->
     return _policy_iteration(system, _initial_gain(system, K0, max_iter), tol, max_iter or 50)
 
 
-def _solution(system: LQSystem, P: torch.Tensor, iterations: int, method: str) -> RiccatiSolution:
-    """K*, Σ*, f* and the residual from P*, after checking that K* is admissible."""
+def _solution(system: LQSystem, scaled: LQSystem, scale: float, P: torch.Tensor, K: torch.Tensor,
+              iterations: int, residual: float, tolerance: float, refinements: int,
+              method: str) -> RiccatiSolution:
+    """Σ*, f* and the solution in the original costs from the verified P of the scaled system.
+
+    f* = tr(P*X0) + [(τ/2)(log det M − n log(πτ)) + γ tr(P*W)] / (1 − γ), the value of f at
+    Σ* = (τ/2)M⁻¹ (tr(Σ*M) = τn/2; docs/theory.md §5), with log det M from a Cholesky factor.
+
+    Raises:
+        ConvergenceError: τ > 0 and M(P*) is numerically singular (condition number above
+            1/√ε): then Σ* = (τ/2)M⁻¹ and the entropy term of f* have no correct digits; or f*
+            overflows.
+    """
     P = (P + P.mT) / 2
-    M = control_curvature(system, P)
-    BPA = system.B.mT @ P @ system.A
-    K = system.gamma * torch.linalg.solve(M, BPA)
-    F = scaled_factors(system, K)
-    if not bool(is_stable_stack(F)):
-        raise UnstableGainError(f"{method} converged to a P whose gain is not admissible (spectral radius "
-                                f"{radius_text(F)} ≥ 1): from P = 0 it finds a non-stabilising solution "
-                                "where Q does not see an unstable mode; policy iteration from an admissible "
-                                "gain finds the stabilising one")
+    M = control_curvature(scaled, P)
+    n = system.action_dim
     if system.tau > 0:
-        Sigma = 0.5 * system.tau * torch.linalg.inv(M)
+        eig = torch.linalg.eigvalsh(M)
+        cond = float(eig.max() / eig.min()) if float(eig.min()) > 0 else math.inf
+        if not cond <= 1 / math.sqrt(torch.finfo(system.dtype).eps):
+            raise ConvergenceError(f"{method}: M(P*) = R + γBᵀP*B + γΣD_jᵀP*D_j has condition number {cond:.3g} in "
+                                   f"{system.dtype}, so Σ* = (τ/2)M⁻¹ and the entropy term of f* cannot be computed "
+                                   "(R is too small against BᵀP*B)")
+        L = torch.linalg.cholesky(M)
+        logdet = 2 * float(torch.log(L.diagonal()).sum()) + n * math.log(scale)
+        Sigma = 0.5 * system.tau * torch.cholesky_inverse(L) / scale
         Sigma = (Sigma + Sigma.mT) / 2
+        entropy = 0.5 * system.tau * (logdet - n * math.log(math.pi * system.tau))
     else:
-        Sigma = torch.zeros_like(M)
-    f = trace(P @ system.X0) + _q(system, Sigma, P, M)   # P = P_{K*} at the optimum
-    residual = _relative_change(P, _riccati_from_gain(system, P, BPA, K))
-    return RiccatiSolution(P=P, K=K, Sigma=Sigma, cost=float(f), residual=residual, iterations=iterations,
-                           method=method)
+        Sigma, entropy = torch.zeros_like(M), 0.0
+    f = scale * float(trace(P @ system.X0))
+    noise = system.gamma * scale * float(trace(P @ system.W)) if system.W is not None else 0.0
+    f = f + (entropy + noise) / (1 - system.gamma)
+    P = scale * P
+    if not (math.isfinite(f) and bool(torch.isfinite(P).all())):
+        raise ConvergenceError(f"{method}: the optimal cost or P* overflows {system.dtype}")
+    return RiccatiSolution(P=P, K=K, Sigma=Sigma, cost=f, residual=residual, iterations=iterations,
+                           method=method, tolerance=tolerance, refinements=refinements)

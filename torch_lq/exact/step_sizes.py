@@ -1,4 +1,4 @@
-"""The step sizes of the paper's Theorem 3.1 (global convergence of RPG).
+"""The step sizes of the paper's Theorem 3.1 (global convergence of RPG; docs/theory.md §6).
 
 The theorem (scalar state, m = 1) states, for an admissible (K, Σ) with Σ ⪯ I and τ ∈ (0, 2σ_min(R)],
 
@@ -11,7 +11,7 @@ How its loose formula is read here:
 - "R" in the first denominator is ‖R‖ (spectral norm), as in the theorem's proof.
 - "f(K)" is f(K, Σ) at the given (initial) policy, and "K" in τK/(2(1−γ)) is k = n, the
   action dimension (as in the lower bound of Lemma 3.6 it comes from).
-- BᵀB + DᵀD is Σ_j D_jᵀD_j + BᵀB (n×n) in this library's noise convention (DESIGN.md §1).
+- BᵀB + DᵀD is Σ_j D_jᵀD_j + BᵀB (n×n) in this library's noise convention (docs/theory.md §1).
 
 Why the first term bounds 1/‖M_K‖: by Lemma 3.6, f ≥ μ‖P_K‖ + τn/(2(1−γ)) log(σ_min(R)/(πτ)),
 and ‖M_K‖ ≤ ‖R‖ + γ‖P_K‖ ‖BᵀB + ΣD_jᵀD_j‖.  Both steps hold verbatim for m > 1 with μ = λ_min(X0)
