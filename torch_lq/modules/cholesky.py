@@ -1,4 +1,4 @@
-"""Gradients through the Cholesky map Σ = L Lᵀ (DESIGN.md §4.1).
+"""Gradients through the Cholesky map Σ = L Lᵀ (docs/theory.md §7).
 
 For a function f of Σ with symmetric gradient G = ∇_Σ f, the gradient with respect to the
 lower-triangular factor L is ∇_L f = tril(2 G L).  SB-RPG estimates ∇_L f from perturbations of L
