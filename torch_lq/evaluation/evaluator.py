@@ -1,4 +1,4 @@
-"""Exact scoring of a TorchRL agent's linear-Gaussian policy on an LQ system (DESIGN.md §2).
+"""Exact scoring of a TorchRL agent's linear-Gaussian policy on an LQ system (docs/theory.md §3).
 
 LQEnv has what no other benchmark environment has: the exact cost f(K, Σ) of every Gaussian
 linear policy u ~ N(−Kx, Σ) and the optimum f* (Riccati).  :class:`ExactEvaluator` is the hook
