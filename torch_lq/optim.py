@@ -1,4 +1,4 @@
-"""The RPG update of paper eqs. (4)–(5) as a ``torch.optim.Optimizer`` (DESIGN.md §3).
+"""The RPG update of paper eqs. (4)–(5) as a ``torch.optim.Optimizer`` (docs/theory.md §6.1).
 
     K ← K − η₁ K.grad,            Σ ← Σ − η₂ Σ G Σ,   G = ∇_Σ f pulled back from ``L_raw.grad``
 
@@ -65,7 +65,7 @@ class PolicyOptimizer(torch.optim.Optimizer):
     A parameter whose ``.grad`` is None is left alone.  Population dims [*pop] are handled
     elementwise.  A caller holding an estimate of ∇_L f (SB-RPG) stores it with
     :meth:`set_cholesky_gradient`.  ``pullback="paper"`` replaces the exact inverse by the paper's
-    G = ½ L⁻¹ ∇_L f (not symmetric; Σ' is symmetrised), kept to show its error (DESIGN.md §4.1).
+    G = ½ L⁻¹ ∇_L f (not symmetric; Σ' is symmetrised), kept to show its error (docs/theory.md §7.3).
 
     Two parameter groups, ``param_groups[0]`` = {K, ``lr`` = η₁, ``role`` = "K"} and
     ``param_groups[1]`` = {L_raw, ``lr`` = η₂, ``role`` = "Sigma", ``pullback``}, so ``state_dict()``
