@@ -14,7 +14,7 @@ from torch_lq.modules.policy import GaussianLinearPolicy
 
 __all__ = ["PULLBACKS", "SBRPGLoss"]
 
-#: The Σ pull-backs of DESIGN.md §4.1: the exact inverse of the Cholesky map, and the paper's ½L⁻¹ĝ_L.
+#: The Σ pull-backs of docs/theory.md §7.2–§7.3: the exact inverse of the Cholesky map, and the paper's ½L⁻¹ĝ_L.
 PULLBACKS = ("cholesky", "paper")
 
 
@@ -24,7 +24,7 @@ class SBRPGLoss(LossModule):
     The batch is one of :class:`~torch_lq.collectors.PerturbedRolloutCollector`'s (any leading
     dims, e.g. [workers, B, l] from ``MultiSyncCollector``).  With f̂_i = Σ_t γ^t(x_tᵀQx_t +
     u_tᵀRu_t + τ log π(u_t|x_t)) the cost of rollout i, ΔK_i and ΔL_i its perturbations and
-    d₁ = nm, d₂ = n(n+1)/2 (DESIGN.md §3):
+    d₁ = nm, d₂ = n(n+1)/2 (docs/theory.md §8.2–§8.3):
 
         ĝ_K = d₁ · mean_{i: ΔK_i ≠ 0} f̂_i ΔK_i / ‖ΔK_i‖²,    ĝ_L = d₂ · mean_{i: ΔL_i ≠ 0} f̂_i ΔL_i / ‖ΔL_i‖²,
         Ŝ  = mean_i Σ_t γ^t x_t x_tᵀ   (over all rollouts of the batch).
@@ -35,7 +35,7 @@ class SBRPGLoss(LossModule):
 
     - ``pullback="cholesky"`` (default): Ĝ = the exact inverse of ∇_L f = tril(2 G L)
       (:func:`torch_lq.modules.cholesky.sigma_gradient`);
-    - ``pullback="paper"``: Ĝ = sym(½ L⁻¹ ĝ_L), the paper's formula symmetrised (DESIGN.md §4.1:
+    - ``pullback="paper"``: Ĝ = sym(½ L⁻¹ ĝ_L), the paper's formula symmetrised (docs/theory.md §7.3:
       it halves off-diagonal entries for diagonal L), kept to show the difference.
 
     **Control variates** (``control_variates=True``, two-point batches only).  The learner knows its
@@ -67,7 +67,7 @@ class SBRPGLoss(LossModule):
     - ``grad_K`` = ĝ_K [n, m], ``grad_Sigma`` = Ĝ [n, n], ``grad_norm_K``, ``grad_norm_Sigma``;
     - ``state_covariance`` = Ŝ [m, m];
     - ``control_curvature`` = M̂ = (1 − γ)/(1 − γ^l) · Ĝ + (τ/2) Σ⁻¹ [n, n]: since
-      ∇_Σ f = (M_K − (τ/2)Σ⁻¹)/(1 − γ) (DESIGN.md §2, whose factor 1/(1−γ) becomes (1−γ^l)/(1−γ)
+      ∇_Σ f = (M_K − (τ/2)Σ⁻¹)/(1 − γ) (docs/theory.md §3.3, whose factor 1/(1−γ) becomes (1−γ^l)/(1−γ)
       for l-step rollouts up to O(γ^l)), the Σ-gradient estimate is also a model-free estimate of
       the curvature M_K that bounds the safe K-step (η₁ < 1/‖M_K‖); the SB-RPG trainer uses it to
       normalise its step sizes;
