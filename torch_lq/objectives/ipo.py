@@ -13,7 +13,7 @@ __all__ = ["IPOLoss"]
 
 
 class IPOLoss(ModelBasedLoss):
-    """Policy iteration (DESIGN.md §2; the IPO method of Guo, Li & Xu) as a regression loss.
+    """Policy iteration (docs/theory.md §6.3; the IPO method of Guo, Li & Xu) as a regression loss.
 
     At the policy's current K (admissible), with P_K the value matrix and M_K the control
     curvature, policy iteration moves to the greedy policy
