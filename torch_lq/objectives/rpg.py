@@ -19,7 +19,7 @@ class RPGLoss(ModelBasedLoss):
     """The exact RPG objective of Diaz, Li & Zhang (paper §3), over a :class:`GaussianLinearPolicy`.
 
     Model-based: the loss reads nothing from the tensordict (any, or none, may be passed) and
-    evaluates the closed forms of DESIGN.md §2 at the policy's current (K, Σ = L Lᵀ).
+    evaluates the closed forms of docs/theory.md §3 at the policy's current (K, Σ = L Lᵀ).
 
     ``loss_objective`` has the value f(K, Σ) and a surrogate gradient:
 
