@@ -1,4 +1,4 @@
-"""SB-RPG training (paper Algorithm 1, DESIGN.md §3): defaults that need no per-system tuning.
+"""SB-RPG training (paper Algorithm 1, docs/theory.md §8): defaults that need no per-system tuning.
 
 One iteration is TorchRL's usual step: a batch from
 :class:`~torch_lq.collectors.PerturbedRolloutCollector`, :class:`~torch_lq.objectives.sbrpg.SBRPGLoss`
@@ -9,7 +9,7 @@ the exact cost; never to choose a step):
 
 - **Step sizes normalised by estimated curvature** (``step_rule="normalized"``, default).  The
   K-step behaves like K ← K − 2η₁E_K and is a guaranteed descent step for η₁ < 1/‖M_K‖
-  (DESIGN.md §3); the Σ-step is stable while η₂(1−γ^l)/(1−γ)·λ_max(ΣM_K) stays below 1.  M_K is
+  (docs/theory.md §6.1); the Σ-step is stable while η₂(1−γ^l)/(1−γ)·λ_max(ΣM_K) stays below 1.  M_K is
   estimated from the same rollouts, from the Σ-gradient estimate itself:
   M̂ = (1−γ)/(1−γ^l)·Ĝ + (τ/2)Σ⁻¹ (SBRPGLoss's ``control_curvature``), smoothed by an
   exponential moving average M̄.  Then
