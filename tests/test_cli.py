@@ -11,7 +11,7 @@ import torch
 from torch_lq import exact
 from torch_lq.system import LQSystem
 
-REFERENCE_COST = 1.0082251175556403  # DESIGN.md §5
+REFERENCE_COST = 1.0082251175556403  # docs/theory.md §5.4
 
 
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
