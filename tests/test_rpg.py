@@ -28,7 +28,7 @@ def _np(system: LQSystem) -> dict:
 
 
 def _reference_step(system: LQSystem, K: np.ndarray, Sigma: np.ndarray, eta1: float, eta2: float):
-    """Eqs. (4)–(5) with numpy: K − η₁∇_K f S⁻¹, Σ − η₂Σ∇_Σ fΣ, from Kronecker solves of DESIGN.md §2."""
+    """Eqs. (4)–(5) with numpy: K − η₁∇_K f S⁻¹, Σ − η₂Σ∇_Σ fΣ, from Kronecker solves of docs/theory.md §3."""
     s = _np(system)
     A, B, C, D, g, tau = s["A"], s["B"], s["C"], s["D"], s["gamma"], s["tau"]
     m = A.shape[0]
