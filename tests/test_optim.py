@@ -77,7 +77,7 @@ class TestStep:
             opt.set_cholesky_gradient(torch.zeros(2, 2, dtype=F64))
 
     def test_paper_pullback_option(self):
-        """pullback="paper": G = ½L⁻¹∇_L f; for diagonal L it halves G's off-diagonal (DESIGN.md §4.1)."""
+        """pullback="paper": G = ½L⁻¹∇_L f; for diagonal L it halves G's off-diagonal (docs/theory.md §7.3)."""
         G = 0.1 * _sym(3)
         policy = GaussianLinearPolicy(K=torch.zeros(3, 1), Sigma=torch.eye(3))
         opt = PolicyOptimizer(policy, lr_K=0.1, lr_Sigma=0.3, pullback="paper")
