@@ -68,7 +68,7 @@ class TestConstruction:
             s.replace(gamma=2.0)
 
     def test_paper_form(self):
-        """D_j = (column j of D)ᵀ, so Σ_j D_jᵀ D_j = D Dᵀ (DESIGN.md §1)."""
+        """D_j = (column j of D)ᵀ, so Σ_j D_jᵀ D_j = D Dᵀ (docs/theory.md §1.1)."""
         s = LQSystem.paper()
         D = torch.tensor([[0.05, 0.13, 0.12], [0.13, 0.07, 0.10], [0.12, 0.10, 0.03]], dtype=torch.float64)
         assert s.D.shape == (3, 1, 3)
