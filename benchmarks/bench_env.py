@@ -31,7 +31,7 @@ BATCHES = (1, 1024, 65536)
 
 def plain_loop(system: LQSystem, K: torch.Tensor, L: torch.Tensor, batch: int, steps: int,
                generator: torch.Generator) -> dict[str, torch.Tensor]:
-    """The reference: the dynamics of DESIGN.md §1 and the Gaussian policy as a bare torch loop."""
+    """The reference: the dynamics of docs/theory.md §1 and the Gaussian policy as a bare torch loop."""
     A, B, C, D, Q, R = system.A, system.B, system.C, system.D, system.Q, system.R
     m, n, p, q = A.shape[0], B.shape[1], C.shape[0], D.shape[0]
     C_flat, D_flat = C.reshape(p * m, m), D.reshape(q * m, n)
