@@ -19,7 +19,7 @@ The agents:
   they use a ``ProbabilisticActor``.
 - critic: :class:`QuadraticValue`, V(x) = −(xᵀPx + c), in a ``ValueOperator``.  For every
   Gaussian linear policy the value of the reward r = −(xᵀQx + uᵀRu) is exactly of this form
-  (P = P_K of DESIGN.md §2), so the critic has no approximation error and the GAE advantages
+  (P = P_K of docs/theory.md §3.1), so the critic has no approximation error and the GAE advantages
   no bias once it has fitted; an MLP could only approximate it, and its error would move the
   agent's fixed point.  The fit is logged as ``critic/P_error`` = ‖P − P_K‖_F.
 
