@@ -1,4 +1,4 @@
-"""SB-RPG's perturbed rollouts (paper Algorithm 1, DESIGN.md §3) as a TorchRL collector.
+"""SB-RPG's perturbed rollouts (paper Algorithm 1, docs/theory.md §8) as a TorchRL collector.
 
 Each batch evaluates M random perturbations of the current policy (K, Σ = L Lᵀ):
 
@@ -11,7 +11,7 @@ Each batch evaluates M random perturbations of the current policy (K, Σ = L L�
 
 Design (why a :class:`~torchrl.collectors.BaseCollector` subclass and not a stock ``Collector``
 over an environment that carries the perturbation in its state): the stock collector steps the
-environment through TensorDicts, about 100–200 µs of Python per step (notes §1), which alone
+environment through TensorDicts, about 100–200 µs of Python per step (measured with TorchRL 0.14.1), which alone
 would take most of the 10 s budget of a 4·10⁶-step run.  Here one batch is a pure-tensor loop over
 :meth:`LQEnv.step_tensors <torch_lq.envs.LQEnv.step_tensors>` (:func:`rollout_statistics`), about
 0.4 µs per transition at M = 100, and the collector still presents the standard interface: it
@@ -162,7 +162,7 @@ def _check_radius(radius) -> tuple[float, float]:
 
 
 class PerturbedRolloutCollector(BaseCollector):
-    """Batches of perturbed-policy rollouts for SB-RPG (paper Algorithm 1; DESIGN.md §3).
+    """Batches of perturbed-policy rollouts for SB-RPG (paper Algorithm 1; docs/theory.md §8).
 
     Args:
         create_env_fn: an :class:`~torch_lq.envs.LQEnv`, or a callable returning one (called with
