@@ -1,4 +1,4 @@
-"""The LQ system with multiplicative noise as a batched TorchRL environment (DESIGN.md §1, §6).
+"""The LQ system with multiplicative noise as a batched TorchRL environment (docs/theory.md §1).
 
 One environment holds a whole population of trajectories in its batch: one
 ``env.rollout(l, policy, break_when_any_done=False)`` steps all of them at once as tensors.
@@ -47,7 +47,7 @@ class LQEnv(EnvBase):
         dtype: torch.float32 or torch.float64 (default: the system's dtype).
         noise: law of the dynamics noise w^x, w^u, e and of the driving noise of x0,
             ``"gaussian"`` (default) or ``"rademacher"`` (±1 with probability ½); both have
-            zero mean and unit variance, so the closed forms of DESIGN.md §2 hold for either.
+            zero mean and unit variance, so the closed forms of docs/theory.md §3–§4 hold for either.
             The policy noise ``action_noise`` is always standard normal.
         common_random_numbers: k ≥ 1. Batch dim 0 (size B, divisible by k) is split into k
             blocks of B/k, and element i of every block shares x0, every dynamics noise draw
@@ -225,7 +225,7 @@ class LQEnv(EnvBase):
     # ------------------------------------------------------------------ dynamics
     def step_tensors(self, x: torch.Tensor, u: torch.Tensor,
                      noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """One step of DESIGN.md §1 on plain tensors: (x_{t+1} [..., m], reward [..., 1]).
+        """One step of docs/theory.md §1 on plain tensors: (x_{t+1} [..., m], reward [..., 1]).
 
         ``x`` [..., m] and ``u`` [..., n] broadcast against each other; ``noise`` has the layout
         of :meth:`draw_noise` (drawn from the environment's generator when None).  No
