@@ -1,4 +1,4 @@
-"""Discounted, entropy-regularised costs of rollouts (DESIGN.md §1, §3: the f̂ of SB-RPG).
+"""Discounted, entropy-regularised costs of rollouts (docs/theory.md §1, §8: the f̂ of SB-RPG).
 
     Ĉ = Σ_{t<l} γ^t ( x_tᵀQx_t + u_tᵀRu_t + τ log π(u_t|x_t) ) = Σ_{t<l} γ^t ( −r_t + τ log π(u_t|x_t) )
 
