@@ -1,4 +1,4 @@
-"""The Gaussian linear policy π_{K,Σ}(u|x) = N(−Kx, Σ) as a TensorDict module (DESIGN.md §1, §6).
+"""The Gaussian linear policy π_{K,Σ}(u|x) = N(−Kx, Σ) as a TensorDict module (docs/theory.md §1, §7).
 
 Σ = L Lᵀ is parameterised by an unconstrained matrix ``L_raw``:
 
