@@ -1,4 +1,4 @@
-"""The discounted LQ system with multiplicative noise and its validation (DESIGN.md §1).
+"""The discounted LQ system with multiplicative noise and its validation (docs/theory.md §1).
 
     x_{t+1} = A x_t + B u_t + Σ_i C_i x_t w^x_{t,i} + Σ_j D_j u_t w^u_{t,j} + W^{1/2} e_t
 
@@ -118,7 +118,7 @@ def _check_float_dtype(dtype: Any) -> torch.dtype:
 
 
 class LQSystem:
-    """A discounted, entropy-regularised LQ problem with multiplicative noise (DESIGN.md §1).
+    """A discounted, entropy-regularised LQ problem with multiplicative noise (docs/theory.md §1).
 
     Args:
         A: state matrix, m×m (m ≥ 1).
@@ -263,7 +263,7 @@ class LQSystem:
         ``A, C, Q, X0`` are scalars, ``B`` has n entries and ``D`` is the n×n matrix of the
         paper's noise term uᵀ D w^u with w^u ∈ R^n.  Channel j of that term is
         (column j of D)ᵀ u w^u_j, so D_j = (D[:, j])ᵀ (a 1×n matrix) and Σ_j D_jᵀD_j = D Dᵀ
-        (DESIGN.md §1; the paper writes DᵀD, equal for its symmetric D).
+        (docs/theory.md §1; the paper writes DᵀD, equal for its symmetric D).
         """
         B = _as_tensor("B", B, dtype).reshape(1, -1)
         n = B.shape[1]
