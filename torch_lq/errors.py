@@ -6,7 +6,7 @@ Each subclasses the standard exception a caller would catch for the same trouble
 from __future__ import annotations
 
 __all__ = ["UnstableGainError", "ConvergenceError", "NonPositiveDefiniteError", "LineSearchError",
-           "DivergedRolloutError"]
+           "DivergedRolloutError", "IdentificationError"]
 
 
 class UnstableGainError(ValueError):
@@ -28,3 +28,9 @@ class LineSearchError(RuntimeError):
 class DivergedRolloutError(RuntimeError):
     """A batch's rollout costs or state moments, or the estimates made from them, are not finite
     (a perturbed policy's state diverged)."""
+
+
+class IdentificationError(RuntimeError):
+    """An estimate made from sampled transitions is unusable: a singular regression design (the data
+    do not excite every direction), an estimated Q-function whose H_uu is not positive definite, or
+    an identified system whose Riccati equation has no stabilising solution."""

@@ -1,0 +1,221 @@
+"""LSTD-Q for the entropy-regularised quadratic Q-function, and the soft improvement step
+(docs/baselines.md §4–§6; to become docs/theory.md §10).
+
+For the Gaussian linear policy π = N(−Kx, Σ) the soft Q-function (cost of taking u in x, then
+following π, the entropy term τ log π counted from the next step on) is exactly quadratic,
+
+    Q(x, u) = zᵀ H z + c,   z = [x; u],
+
+and satisfies the Bellman equation (expected over u' ~ π(·|x'), with h = E τ log π = −(τ/2)(n + log det 2πΣ))
+
+    Q(x, u) = xᵀQx + uᵀRu + γ E[ Q(x', u') + h | x, u ],
+    E_{u'}[z'z'ᵀ | x'] = Γ x'x'ᵀ Γᵀ + diag(0, Σ),   Γ = [I; −K].
+
+With features φ(z) = [monomials of z; 1] (``torch_lq.modules.sysid.monomials``) and
+ξ(x') = [monomials of x'; 1], the expected next features are ψ = T_π ξ(x') for a linear map T_π
+fixed by (K, Σ), and LSTD-Q (Bradtke & Barto 1996; Lagoudakis & Parr 2003) solves
+
+    Σ_t φ_t (φ_t − γ T_π ξ_t)ᵀ θ = Σ_t φ_t (c_t + γ h),    c_t = −r_t.
+
+The Q-function class is exact, so the population solution is the true θ under any distribution of
+(x, u) with a non-singular design: the data may come from any behaviour policy (the expectation
+over u' is taken in closed form, no importance weights).  The sums Σφφᵀ, Σφξᵀ, Σφc do not depend on
+the evaluated policy, so policy iteration on a fixed data set costs one small solve per step.
+
+Why a critic module and not a ``LossModule``: LSTD-Q is a closed-form least-squares (instrumental
+variable) solve, not an objective to descend, and the improvement is an exact arg-min; a loss with
+gradients would add a step size and an inner loop that converge to the same point.  The update
+:func:`soft_improvement` is the IPO step (``torch_lq.objectives.IPOLoss``) with H in place of the
+model: K' = H_uu⁻¹ H_ux, Σ' = (τ/2) H_uu⁻¹.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torch_lq.errors import IdentificationError
+from torch_lq.modules.sysid import TRANSITION_KEYS, monomials, symmetric_from_monomials
+
+__all__ = ["LSTDQ", "LSTDQStatistics", "soft_improvement", "expected_next_features"]
+
+
+@dataclass
+class LSTDQStatistics:
+    """The policy-independent sums of LSTD-Q: Σφφᵀ [d, d], Σφξᵀ [d, s_m + 1], Σφc [d] (d = s_z + 1)."""
+
+    phi_phi: torch.Tensor
+    phi_xi: torch.Tensor
+    phi_cost: torch.Tensor
+    count: int
+
+    @classmethod
+    def from_features(cls, phi: torch.Tensor, xi: torch.Tensor, cost: torch.Tensor) -> "LSTDQStatistics":
+        """From features φ [N, d], next-state features ξ [N, s_m + 1] (samples, or their conditional
+        expectations) and costs c [N]."""
+        return cls(phi.mT @ phi, phi.mT @ xi, phi.mT @ cost, phi.shape[0])
+
+    def __add__(self, other: "LSTDQStatistics") -> "LSTDQStatistics":
+        return LSTDQStatistics(self.phi_phi + other.phi_phi, self.phi_xi + other.phi_xi,
+                               self.phi_cost + other.phi_cost, self.count + other.count)
+
+
+def features(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """φ(z) = [monomials of z = [x; u]; 1]  [N, s_z + 1]."""
+    z = torch.cat([x, u], dim=-1)
+    return torch.cat([monomials(z), z.new_ones(*z.shape[:-1], 1)], dim=-1)
+
+
+def next_features(x_next: torch.Tensor) -> torch.Tensor:
+    """ξ(x') = [monomials of x'; 1]  [N, s_m + 1]."""
+    return torch.cat([monomials(x_next), x_next.new_ones(*x_next.shape[:-1], 1)], dim=-1)
+
+
+def expected_next_features(K: torch.Tensor, Sigma: torch.Tensor) -> torch.Tensor:
+    """T_π [s_z + 1, s_m + 1] with E_{u'~π}[φ(x', u')] = T_π ξ(x') (module docstring)."""
+    n, m = K.shape
+    Gamma = torch.cat([torch.eye(m, dtype=K.dtype, device=K.device), -K], dim=0)      # [m + n, m]
+    i, j = torch.triu_indices(m, m, device=K.device)
+    basis = K.new_zeros(len(i), m, m)
+    basis[torch.arange(len(i)), i, j] = 1.0
+    basis = basis + basis.mT * (i != j).to(K.dtype)[:, None, None]     # x'x'ᵀ = Σ ξ_kl basis_kl
+    a, b = torch.triu_indices(m + n, m + n, device=K.device)
+    images = (Gamma @ basis @ Gamma.mT)[:, a, b]                        # [s_m, s_z]
+    offset = K.new_zeros(m + n, m + n)
+    offset[m:, m:] = Sigma
+    T = K.new_zeros(len(a) + 1, len(i) + 1)
+    T[:-1, :-1] = images.mT
+    T[:-1, -1] = offset[a, b]
+    T[-1, -1] = 1.0
+    return T
+
+
+def entropy_term(Sigma: torch.Tensor, tau: float) -> float:
+    """h = E τ log π(u|x) = −(τ/2)(n + log det 2πΣ)."""
+    if tau == 0:
+        return 0.0
+    n = Sigma.shape[-1]
+    return -0.5 * tau * (n + n * math.log(2 * math.pi) + float(torch.logdet(Sigma)))
+
+
+def soft_improvement(H: torch.Tensor, state_dim: int, tau: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The soft greedy policy of Q(x, u) = zᵀHz + c: π'(u|x) ∝ exp(−Q(x, u)/τ), i.e.
+    K' = H_uu⁻¹ H_ux and Σ' = (τ/2) H_uu⁻¹ (docs/baselines.md §6).
+
+    Raises:
+        ValueError: tau ≤ 0 (Σ' would not be positive definite).
+        torch_lq.errors.IdentificationError: H_uu is not positive definite (an estimate too noisy to
+            define a greedy policy).
+    """
+    if not tau > 0:
+        raise ValueError(f"soft improvement needs tau > 0 (Σ' = (τ/2)H_uu⁻¹), got tau={tau}")
+    m = state_dim
+    H = (H + H.mT) / 2
+    L, info = torch.linalg.cholesky_ex(H[m:, m:])
+    if int(info) != 0 or not bool(torch.isfinite(H).all()):
+        raise IdentificationError("the estimated H_uu is not positive definite: the Q-function estimate defines "
+                                  "no greedy policy (more transitions or more action noise are needed)")
+    K = torch.cholesky_solve(H[m:, :m], L)
+    Sigma = 0.5 * tau * torch.cholesky_inverse(L)
+    return K, (Sigma + Sigma.mT) / 2
+
+
+class LSTDQ(TensorDictModuleBase):
+    """The LSTD-Q critic of a Gaussian linear policy: transitions -> (H, c) with standard errors
+    (module docstring; docs/baselines.md §5).
+
+    Args:
+        state_dim, action_dim: m, n.
+        gamma: discount γ ∈ (0, 1).
+        tau: entropy temperature τ ≥ 0.
+        chunk_size: transitions per chunk of the feature computations.
+
+    ``forward(transitions, K, Sigma)`` returns a TensorDict with ``H`` [m+n, m+n], ``c`` and their
+    HC0 (sandwich) standard errors ``H_se``, ``c_se``: the estimate of the soft Q-function of
+    N(−Kx, Σ).  The transitions (keys :data:`~torch_lq.modules.sysid.TRANSITION_KEYS`) may come
+    from any behaviour policy.  :meth:`statistics` and :meth:`solve` split this for policy
+    iteration on a fixed data set.
+
+    Raises:
+        torch_lq.errors.IdentificationError: the LSTD-Q matrix is singular (unexciting data).
+    """
+
+    in_keys = list(TRANSITION_KEYS)
+    out_keys = ["H", "c", "H_se", "c_se"]
+
+    def __init__(self, state_dim: int, action_dim: int, *, gamma: float, tau: float,
+                 chunk_size: int = 1 << 16) -> None:
+        super().__init__()
+        if not 0 < gamma < 1:
+            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
+        if not tau >= 0:
+            raise ValueError(f"tau must be ≥ 0, got {tau!r}")
+        self.state_dim, self.action_dim, self.gamma, self.tau = state_dim, action_dim, float(gamma), float(tau)
+        self.chunk_size = chunk_size
+
+    def _chunks(self, transitions: TensorDictBase):
+        m, n = self.state_dim, self.action_dim
+        flat = transitions.reshape(-1)
+        for key, width in zip(TRANSITION_KEYS, (m, n, m, 1)):
+            if flat.get(key, None) is None or flat.get(key).shape[-1] != width:
+                raise ValueError(f"the transitions need the key {key!r} with last dimension {width}")
+        for start in range(0, flat.shape[0], self.chunk_size):
+            block = flat[start:start + self.chunk_size]
+            x, u = block["observation"].detach().double(), block["action"].detach().double()
+            x_next, reward = block["next", "observation"].detach().double(), block["next", "reward"].detach().double()
+            if not (torch.isfinite(x_next).all() and torch.isfinite(reward).all()):
+                raise ValueError("the transitions have non-finite states or rewards (a diverged rollout?)")
+            yield features(x, u), next_features(x_next), -reward[:, 0]
+
+    def statistics(self, transitions: TensorDictBase) -> LSTDQStatistics:
+        """The policy-independent sums over ``transitions``."""
+        total = None
+        for phi, xi, cost in self._chunks(transitions):
+            part = LSTDQStatistics.from_features(phi, xi, cost)
+            total = part if total is None else total + part
+        return total
+
+    def _system(self, stats: LSTDQStatistics, K: torch.Tensor, Sigma: torch.Tensor):
+        T = expected_next_features(K, Sigma)
+        A = stats.phi_phi - self.gamma * stats.phi_xi @ T.mT
+        b = stats.phi_cost + self.gamma * entropy_term(Sigma, self.tau) * stats.phi_phi[:, -1]
+        return A, b, T
+
+    def solve(self, stats: LSTDQStatistics, K: torch.Tensor, Sigma: torch.Tensor) -> torch.Tensor:
+        """θ [s_z + 1] of the LSTD-Q equation for the policy (K, Σ)."""
+        A, b, _ = self._system(stats, K, Sigma)
+        LU, pivots, info = torch.linalg.lu_factor_ex(A)
+        theta = torch.linalg.lu_solve(LU, pivots, b[:, None])[:, 0]
+        if int(info) != 0 or not bool(torch.isfinite(theta).all()):
+            raise IdentificationError("the LSTD-Q matrix is singular: the transitions do not excite every quadratic "
+                                      "feature (more transitions or more action noise are needed)")
+        return theta
+
+    def quadratic(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(H, c) from θ."""
+        return symmetric_from_monomials(theta[:-1], self.state_dim + self.action_dim, halve=True), theta[-1]
+
+    def standard_errors(self, transitions: TensorDictBase, stats: LSTDQStatistics, K: torch.Tensor,
+                        Sigma: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """HC0 standard errors of θ: diag(A⁻¹ (Σ φφᵀ δ²) A⁻ᵀ), δ the temporal-difference residuals."""
+        A, b, T = self._system(stats, K, Sigma)
+        h = entropy_term(Sigma, self.tau)
+        meat = torch.zeros_like(A)
+        for phi, xi, cost in self._chunks(transitions):
+            delta = cost + self.gamma * (h + xi @ (T.mT @ theta)) - phi @ theta
+            weighted = phi * delta[:, None]
+            meat += weighted.mT @ weighted
+        Ainv = torch.linalg.inv(A)
+        return (Ainv @ meat @ Ainv.mT).diagonal().clamp_min(0).sqrt()
+
+    def forward(self, transitions: TensorDictBase, K: torch.Tensor, Sigma: torch.Tensor) -> TensorDict:
+        """The estimate of the soft Q-function of N(−Kx, Σ) and its standard errors."""
+        stats = self.statistics(transitions)
+        theta = self.solve(stats, K, Sigma)
+        se = self.standard_errors(transitions, stats, K, Sigma, theta)
+        H, c = self.quadratic(theta)
+        H_se, c_se = self.quadratic(se)
+        return TensorDict(H=H, c=c, H_se=H_se, c_se=c_se, batch_size=[])
