@@ -26,14 +26,16 @@ from torch_lq.errors import ConvergenceError, DivergedRolloutError, Identificati
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.modules.sysid import SystemIdentification
 from torch_lq.system import LQSystem
-from torch_lq.trainers.common import TrainResult, initial_policy, progress_row
+from torch_lq.trainers.common import TrainResult, check_seed, initial_policy, progress_row
 
-__all__ = ["BudgetedRollouts", "CertaintyEquivalence", "certainty_equivalence", "train_ce", "behaviour_policy",
-           "CE_DEFAULTS"]
+__all__ = ["BudgetedRollouts", "CertaintyEquivalence", "certainty_equivalence", "train_ce", "check_ce",
+           "behaviour_policy", "make_sampler", "plan_rollouts", "CE_DEFAULTS"]
 
 #: Trajectories per ``env.rollout`` call (memory of one call ∝ this × horizon).
 MAX_BATCH = 1 << 14
 CE_DEFAULTS = dict(horizon=20, exploration=1.0)
+#: The default budget of ``train_ce`` (the issue's target: relative error ≤ 1e-6 on the paper's system).
+DEFAULT_BUDGET = 100_000
 
 
 class BudgetedRollouts:
@@ -48,8 +50,7 @@ class BudgetedRollouts:
     """
 
     def __init__(self, env: LQEnv, budget: int) -> None:
-        if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
-            raise ValueError(f"budget must be a positive integer number of environment steps, got {budget!r}")
+        check_positive_int("budget", budget, "a positive integer number of environment steps")
         if len(env.batch_size) != 1:
             raise ValueError(f"env must have a 1-d batch size (b,), got {tuple(env.batch_size)}")
         self.env, self.budget, self.used = env, budget, 0
@@ -93,9 +94,6 @@ def plan_rollouts(budget: int, horizon: int) -> tuple[int, int, int]:
 
 def behaviour_policy(policy: GaussianLinearPolicy, exploration: float) -> GaussianLinearPolicy:
     """N(−K0 x, exploration·Σ0): the initial policy with its covariance scaled."""
-    if not (isinstance(exploration, (int, float)) and not isinstance(exploration, bool) and exploration > 0
-            and math.isfinite(exploration)):
-        raise ValueError(f"exploration must be a positive number (the scale of Σ0), got {exploration!r}")
     return GaussianLinearPolicy(K=policy.K.detach(), Sigma=exploration * policy.Sigma.detach(),
                                 dtype=policy.K.dtype, device=policy.K.device)
 
@@ -134,7 +132,20 @@ def certainty_equivalence(rollouts: TensorDictBase, *, gamma: float, tau: float)
     return CertaintyEquivalence(K=solution.K, Sigma=solution.Sigma, estimate=estimate, system=system)
 
 
-def train_ce(system: LQSystem, *, budget: int = 100_000, seed: int = 0, K0=None, Sigma0=None,
+def check_ce(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seed: int = 0, K0=None, Sigma0=None,
+             horizon: int = CE_DEFAULTS["horizon"], exploration: float = CE_DEFAULTS["exploration"]) -> None:
+    """Every argument check of :func:`train_ce` (ValueError/TypeError naming the argument), no work."""
+    if not isinstance(system, LQSystem):
+        raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
+    check_seed(seed)
+    check_positive_int("budget", budget, "a positive integer number of environment steps")
+    check_positive_int("horizon", horizon, "a positive integer number of steps per trajectory")
+    if isinstance(exploration, bool) or not isinstance(exploration, (int, float)) or not (
+            exploration > 0 and math.isfinite(exploration)):
+        raise ValueError(f"exploration must be a positive number (the scale of Σ0), got {exploration!r}")
+
+
+def train_ce(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seed: int = 0, K0=None, Sigma0=None,
              progress: bool = False, horizon: int = CE_DEFAULTS["horizon"],
              exploration: float = CE_DEFAULTS["exploration"], optimum: exact.RiccatiSolution | None = None
              ) -> TrainResult:
@@ -167,7 +178,7 @@ def train_ce(system: LQSystem, *, budget: int = 100_000, seed: int = 0, K0=None,
         (True, True)
     """
     start = time.perf_counter()
-    _check_positive_int("horizon", horizon)
+    check_ce(system, budget=budget, seed=seed, horizon=horizon, exploration=exploration)
     policy = initial_policy(system, K0, Sigma0)
     behaviour = behaviour_policy(policy, exploration)
     optimum = exact.solve_riccati(system) if optimum is None else optimum
@@ -185,13 +196,12 @@ def train_ce(system: LQSystem, *, budget: int = 100_000, seed: int = 0, K0=None,
 def make_sampler(system: LQSystem, budget: int, horizon: int, seed: int) -> tuple[BudgetedRollouts, int, int]:
     """The environment of ``system`` wrapped in a :class:`BudgetedRollouts`, and the (calls, steps)
     of :func:`plan_rollouts` that spend the budget."""
-    if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
-        raise ValueError(f"budget must be a positive integer number of environment steps, got {budget!r}")
     trajectories, calls, steps = plan_rollouts(budget, horizon)
     env = LQEnv(system, batch_size=(trajectories,), seed=seed)
     return BudgetedRollouts(env, budget), calls, steps
 
 
-def _check_positive_int(name: str, value) -> None:
+def check_positive_int(name: str, value, expected: str) -> None:
+    """ValueError naming ``name`` unless ``value`` is a positive int (bools refused)."""
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        raise ValueError(f"{name} must be {expected}, got {value!r}")

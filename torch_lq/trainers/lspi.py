@@ -19,12 +19,14 @@ from tensordict import TensorDictBase
 from torch_lq import exact
 from torch_lq.objectives.lstdq import LSTDQ, soft_improvement
 from torch_lq.system import LQSystem
-from torch_lq.trainers.ce import CE_DEFAULTS, behaviour_policy, make_sampler
+from torch_lq.trainers.ce import CE_DEFAULTS, behaviour_policy, check_ce, check_positive_int, make_sampler
 from torch_lq.trainers.common import TrainResult, initial_policy, progress_row
 
-__all__ = ["soft_lspi", "train_lspi", "LSPI_DEFAULTS"]
+__all__ = ["soft_lspi", "train_lspi", "check_lspi", "LSPI_DEFAULTS"]
 
 LSPI_DEFAULTS = dict(CE_DEFAULTS, max_iterations=30, tol=1e-12)
+#: The default budget of ``train_lspi`` (the issue's target: ≤ 1e-5 on the paper's system, ≤ 1e-3 on a 3×2 one).
+DEFAULT_BUDGET = 1_000_000
 
 
 def soft_lspi(rollouts: TensorDictBase, K0: torch.Tensor, Sigma0: torch.Tensor, *, gamma: float, tau: float,
@@ -60,7 +62,19 @@ def soft_lspi(rollouts: TensorDictBase, K0: torch.Tensor, Sigma0: torch.Tensor, 
     return iterates
 
 
-def train_lspi(system: LQSystem, *, budget: int = 1_000_000, seed: int = 0, K0=None, Sigma0=None,
+def check_lspi(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seed: int = 0, K0=None, Sigma0=None,
+               horizon: int = LSPI_DEFAULTS["horizon"], exploration: float = LSPI_DEFAULTS["exploration"],
+               max_iterations: int = LSPI_DEFAULTS["max_iterations"], tol: float = LSPI_DEFAULTS["tol"]) -> None:
+    """Every argument check of :func:`train_lspi` (ValueError/TypeError naming the argument), no work."""
+    check_ce(system, budget=budget, seed=seed, horizon=horizon, exploration=exploration)
+    if not system.tau > 0:
+        raise ValueError(f"soft LSPI needs tau > 0 (its covariance update Σ = (τ/2)H_uu⁻¹), got tau={system.tau}")
+    check_positive_int("max_iterations", max_iterations, "a positive integer")
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol >= 0:
+        raise ValueError(f"tol must be a number ≥ 0, got {tol!r}")
+
+
+def train_lspi(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seed: int = 0, K0=None, Sigma0=None,
                progress: bool = False, horizon: int = LSPI_DEFAULTS["horizon"],
                exploration: float = LSPI_DEFAULTS["exploration"],
                max_iterations: int = LSPI_DEFAULTS["max_iterations"], tol: float = LSPI_DEFAULTS["tol"],
@@ -94,13 +108,8 @@ def train_lspi(system: LQSystem, *, budget: int = 1_000_000, seed: int = 0, K0=N
         (True, True)
     """
     start = time.perf_counter()
-    if not system.tau > 0:
-        raise ValueError(f"soft LSPI needs tau > 0 (its covariance update Σ = (τ/2)H_uu⁻¹), got tau={system.tau}")
-    for name, value in (("horizon", horizon), ("max_iterations", max_iterations)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    if not (isinstance(tol, (int, float)) and tol >= 0):
-        raise ValueError(f"tol must be a number ≥ 0, got {tol!r}")
+    check_lspi(system, budget=budget, seed=seed, horizon=horizon, exploration=exploration,
+               max_iterations=max_iterations, tol=tol)
     policy = initial_policy(system, K0, Sigma0)
     behaviour = behaviour_policy(policy, exploration)
     optimum = exact.solve_riccati(system) if optimum is None else optimum
