@@ -12,7 +12,7 @@ PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "torch_lq"
 
 #: Each layer may import only from the layers before it (cli and experiments last).
 LAYERS = ["errors", "linalg", "system", "exact", "envs", "modules", "optim", "evaluation", "collectors",
-          "objectives", "trainers", "cli"]
+          "objectives", "trainers", "sweep", "cli"]
 
 
 def _layer(module: str) -> int | None:

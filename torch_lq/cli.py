@@ -235,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-settings", action="store_true",
                    help="sbrpg: the paper's algorithm (one-point, ½L⁻¹ĝ pull-back, fixed η = 0.01, no averaging)")
     p.add_argument("--budget", type=_positive_int, default=1_000_000, help="sbrpg: hard cap on environment steps")
+    from torch_lq.sweep.cli import add_sweep_commands  # sweep GRID, sweep-report DIR
+    add_sweep_commands(sub)
     return parser
 
 

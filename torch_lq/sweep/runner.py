@@ -1,0 +1,74 @@
+"""The sweep driver: run the cells of a grid that ``DIR/results.csv`` does not have yet, record each as it ends."""
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Iterator
+
+import tqdm
+
+from torch_lq.sweep.executors import make_executor
+from torch_lq.sweep.grid import Grid
+from torch_lq.sweep.results import ResultsFile
+
+__all__ = ["run_sweep"]
+
+
+def run_sweep(grid: Grid, out: str | Path, *, executor: str = "process", workers: int | None = None,
+              ray_address: str | None = None, threads: int = 1, retry_failed: bool = False,
+              progress: bool = False) -> dict:
+    """Run every cell of ``grid`` not yet in ``out/results.csv`` and append its row as it finishes.
+
+    A rerun with the same grid and ``out`` runs only the missing cells (matched by their keys), so an
+    interrupted sweep resumes where it stopped; with ``retry_failed`` the failed cells run again too.
+    SIGTERM is treated as Ctrl-C.  An interruption loses no recorded row (see
+    :mod:`torch_lq.sweep.results`) and propagates as KeyboardInterrupt once the executor is stopped.
+
+    Raises:
+        ValueError: (before any cell runs) a bad executor, ``ray_address`` without Ray, Ray not
+            installed, ``out`` a file or holding a results.csv of other columns.
+
+    Returns:
+        ``cells`` (in the grid), ``done`` and ``failed`` (run now), ``skipped`` (recorded before),
+        ``failed_total`` (cells of the grid whose row says failed), ``wall_s`` and ``results`` (the path).
+    """
+    start = time.perf_counter()
+    pool = make_executor(executor, workers, ray_address)
+    results = ResultsFile(out)
+    finished = results.finished(retry_failed=retry_failed)
+    todo = [cell for cell in grid.cells if cell.key not in finished]
+    done = failed = 0
+    if todo:
+        with _sigterm_as_interrupt(), \
+                tqdm.tqdm(total=len(todo), desc="sweep", unit="cell", file=sys.stderr, disable=not progress) as bar, \
+                pool:
+            tasks = ((cell, grid.systems[cell.system], threads) for cell in todo)
+            for cell, outcome in pool.imap_unordered(tasks):
+                results.record(cell, outcome)
+                done, failed = (done + 1, failed) if outcome["status"] == "ok" else (done, failed + 1)
+                bar.set_postfix(failed=failed)
+                bar.update()
+    failed_total = sum(results.rows[cell.key]["status"] != "ok" for cell in grid.cells)
+    return dict(cells=len(grid.cells), done=done, failed=failed, skipped=len(grid.cells) - len(todo),
+                failed_total=failed_total, wall_s=time.perf_counter() - start, results=str(results.path))
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt in the main thread, so a killed sweep stops its workers too."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
