@@ -66,6 +66,21 @@ class TestSpecs:
         assert not ro["next", "done"].any() and not ro["next", "terminated"].any()
         assert not ro["next", "diverged"].any()
 
+    def test_done_and_terminated_are_distinct_tensors(self, paper_system):
+        env = LQEnv(paper_system, batch_size=(5,))
+        for td in (env.reset(), env.rand_step(env.reset())["next"]):
+            assert td["done"] is not td["terminated"]
+            assert td["done"].data_ptr() != td["terminated"].data_ptr()
+
+    @pytest.mark.parametrize("dtype, storage", [(torch.float64, torch.int64), (torch.float32, torch.int32)])
+    def test_state_holds_the_observation_bit_for_bit(self, random_system, dtype, storage):
+        env = LQEnv(random_system, batch_size=(4,), dtype=dtype)
+        ro = _rollout(env, GaussianLinearPolicy(2, 3, dtype=dtype), 3)
+        assert ro["state"].dtype == storage and env.state_spec["state"].dtype == storage
+        assert torch.equal(env.state_of(ro), ro["observation"])
+        assert torch.equal(env.state_of(ro["next"]), ro["next", "observation"])
+        assert ro["observation"].data_ptr() != ro["state"].data_ptr()
+
     def test_truncation_with_step_counter(self, paper_system):
         env = TransformedEnv(LQEnv(paper_system, batch_size=(3,)), StepCounter(max_steps=4))
         ro = _rollout(env, GaussianLinearPolicy(3, 1), 10)
@@ -253,7 +268,7 @@ class TestPopulationAndResets:
         before = td.clone()
         mask = torch.tensor([[True], [False], [True], [False]])
         td.set("_reset", mask)
-        after = env.reset(td)
+        after = env.reset(td, set_state=False)      # TorchRL merges the reset rows into td itself
         for key in ("observation", "action_noise"):
             assert torch.equal(after[key][~mask[:, 0]], before[key][~mask[:, 0]])
             assert not (after[key][mask[:, 0]] == before[key][mask[:, 0]]).any()
@@ -324,9 +339,25 @@ class TestBadInput:
 
     def test_non_finite_state(self, paper_system):
         env = LQEnv(paper_system, batch_size=(2,))
-        td = self._stepped(env, action=torch.zeros(2, 3, dtype=F64), observation=torch.tensor([[1.0], [math.inf]], dtype=F64))
-        with pytest.raises(ValueError, match="'observation' has NaN or infinite entries"):
+        x = torch.tensor([[1.0], [math.inf]], dtype=F64)
+        td = self._stepped(env, action=torch.zeros(2, 3, dtype=F64), state=x.view(torch.int64))
+        with pytest.raises(ValueError, match="'state' has NaN or infinite entries"):
             env.step(td)
+
+    def test_state_as_float_is_refused(self, paper_system):
+        env = LQEnv(paper_system, batch_size=(2,))
+        td = self._stepped(env, action=torch.zeros(2, 3, dtype=F64), state=torch.zeros(2, 1, dtype=F64))
+        with pytest.raises(TypeError, match=r"'state' must have dtype torch.int64 \(x stored bit for bit"):
+            env.step(td)
+
+    def test_overwritten_observation_does_not_move_the_state(self, paper_system):
+        """The observation is the agent's view: garbage written there changes nothing in the step."""
+        env, action = LQEnv(paper_system, batch_size=(2,), seed=1), torch.ones(2, 3, dtype=F64)
+        clean = env.step(self._stepped(env, action=action))
+        env.set_seed(1)
+        dirty = env.step(self._stepped(env, action=action, observation=torch.full((2, 1), math.nan, dtype=F64)))
+        assert torch.equal(clean["next", "state"], dirty["next", "state"])
+        assert torch.equal(clean["next", "reward"], dirty["next", "reward"])
 
     def test_non_finite_initial_state(self, paper_system):
         env = LQEnv(paper_system, batch_size=(2,))

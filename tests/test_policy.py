@@ -120,6 +120,34 @@ class TestForward:
         expected = -0.5 * (eps ** 2).sum(-1) - policy.L_raw.diagonal().sum() - math.log(2 * math.pi)
         torch.testing.assert_close(td["action_log_prob"], expected)
 
+    def test_in_keys_name_the_noise_key(self):
+        """Selecting a policy's inputs by in_keys keeps the environment's common random numbers."""
+        policy = GaussianLinearPolicy(K=torch.randn(2, 1), Sigma=_spd(2))
+        assert policy.in_keys == ["observation", "action_noise"]
+        assert GaussianLinearPolicy(2, 1, noise_key=None).in_keys == ["observation"]
+        td = _td(torch.randn(6, 1, dtype=F64), action_noise=torch.randn(6, 2, dtype=F64), other=torch.zeros(6, 4))
+        full, selected = policy(td.clone()), policy(td.select(*policy.in_keys))
+        assert torch.equal(full["action"], selected["action"])
+        assert torch.equal(selected["action"], selected["loc"] + td["action_noise"] @ policy.scale_tril.mT)
+
+    def test_pure_tensor_methods_are_what_forward_computes(self):
+        """mean/sample/log_prob as tensor functions: forward's outputs, and MultivariateNormal's density."""
+        P, N = 3, 5
+        K, Sigma = torch.randn(P, 1, 2, 3, dtype=F64), _spd(2, P, 1, seed=4)
+        policy = GaussianLinearPolicy(K=K, Sigma=Sigma)
+        x, eps = torch.randn(P, N, 3, dtype=F64), torch.randn(P, N, 2, dtype=F64)
+        td = policy(_td(x, action_noise=eps))
+        L = policy.scale_tril.detach()
+        loc = GaussianLinearPolicy.mean_tensors(x, K)
+        action = GaussianLinearPolicy.sample_tensors(loc, eps, L)
+        log_prob = GaussianLinearPolicy.log_prob_tensors(
+            eps, GaussianLinearPolicy.log_normalizer(L.diagonal(dim1=-2, dim2=-1).log()))
+        torch.testing.assert_close(td["loc"], loc, rtol=0, atol=0)
+        torch.testing.assert_close(td["action"], action, rtol=0, atol=0)
+        torch.testing.assert_close(td["action_log_prob"], log_prob, rtol=1e-14, atol=1e-14)
+        reference = torch.distributions.MultivariateNormal(loc, scale_tril=L).log_prob(action)
+        torch.testing.assert_close(log_prob, reference, rtol=1e-12, atol=1e-12)
+
     def test_generator_reproducible_without_noise_key(self):
         draws = []
         for _ in range(2):

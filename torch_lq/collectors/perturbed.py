@@ -96,9 +96,11 @@ def rollout_statistics(env: LQEnv, K: torch.Tensor, L: torch.Tensor, *, horizon:
                        store_rollouts: bool = False) -> dict[str, torch.Tensor]:
     """Roll out one policy per batch element for ``horizon`` steps: the hot loop of SB-RPG.
 
-    The policy of element b is u = −K_b x + L_b ε (ε = the environment's ``action_noise``, as in
-    :class:`~torch_lq.modules.GaussianLinearPolicy`), so Σ_b = L_b L_bᵀ; L_b need only be lower
-    triangular with a non-zero diagonal (log π uses log|L_ii|, valid for either sign).
+    The policy of element b is u = −K_b x + L_b ε (ε = the environment's ``action_noise``), acted
+    and scored by :class:`~torch_lq.modules.GaussianLinearPolicy`'s own pure-tensor methods
+    (``mean_tensors``, ``sample_tensors``, ``log_normalizer``, ``log_prob_tensors``), so Σ_b = L_b L_bᵀ;
+    L_b need only be lower triangular with a non-zero diagonal (log π uses log|L_ii|, valid for
+    either sign).
 
     Args:
         env: an :class:`~torch_lq.envs.LQEnv` with batch size (B,); its generator supplies x₀ and
@@ -130,17 +132,18 @@ def rollout_statistics(env: LQEnv, K: torch.Tensor, L: torch.Tensor, *, horizon:
     reward = torch.empty(B, horizon, 1, dtype=dtype, device=device)
     action = torch.empty(B, horizon, n, dtype=dtype, device=device) if store_rollouts else None
     x = states[:, 0] = env.draw_initial_state()
+    act, mean = GaussianLinearPolicy.sample_tensors, GaussianLinearPolicy.mean_tensors
     for t in range(horizon):                      # only the dynamics here; the statistics are vectorised below
         eps = noise[:, t] = env.draw_action_noise()
-        u = (L @ eps.unsqueeze(-1) - K @ x.unsqueeze(-1)).squeeze(-1)
+        u = act(mean(x, K), eps, L)
         x, reward[:, t] = env.step_tensors(x, u, env.draw_noise())
         states[:, t + 1] = x
         if action is not None:
             action[:, t] = u
     x, eps = states[:, :horizon], noise
     discount = gamma ** torch.arange(horizon, dtype=dtype, device=device)
-    log_norm = L.diagonal(dim1=-2, dim2=-1).abs().log().sum(-1) + 0.5 * n * math.log(2 * math.pi)
-    log_prob = -0.5 * (eps * eps).sum(-1) - log_norm.unsqueeze(-1)
+    log_norm = GaussianLinearPolicy.log_normalizer(L.diagonal(dim1=-2, dim2=-1).abs().log())
+    log_prob = GaussianLinearPolicy.log_prob_tensors(eps, log_norm.unsqueeze(-1))
     weight = discount.view(1, horizon, 1, 1)
     eye = torch.eye(n, dtype=dtype, device=device)
     out = dict(discounted_cost=(discount * (tau * log_prob - reward.squeeze(-1))).nan_to_num(nan=math.inf),

@@ -26,6 +26,9 @@ __all__ = ["LQEnv", "NOISE_LAWS"]
 #: Laws of the dynamics noise w^x, w^u, e and of x0's driving noise (zero mean, unit variance).
 NOISE_LAWS = ("gaussian", "rademacher")
 
+#: The integer dtype of the same width in which the ``state`` entry holds x bit for bit.
+_STATE_STORAGE = {torch.float64: torch.int64, torch.float32: torch.int32}
+
 
 def _psd_factor(M: torch.Tensor) -> torch.Tensor:
     """F with F Fᵀ = M for a symmetric M ⪰ 0: the Cholesky factor, or V diag(√λ₊) if M is singular."""
@@ -57,7 +60,16 @@ class LQEnv(EnvBase):
 
     Keys (``*bs`` = ``batch_size``):
 
-    - ``observation`` [*bs, m]: the state x.
+    - ``state`` [*bs, m]: the exact state x, the only thing ``_step`` reads besides ``action``
+      and ``diverged`` (as TorchRL's pendulum keeps ``th``/``thdot`` apart from what the agent
+      sees).  It is stored bit for bit as an integer tensor (int64 for a float64 environment,
+      int32 for float32; :meth:`state_of` decodes it), so that no transform of the agent's view
+      can change the dynamics: ``DoubleToFloat()`` with its default keys casts every float64
+      entry of the specs, and would otherwise round the state to float32 at every step.
+    - ``observation`` [*bs, m]: the state x as the agent sees it, a separate tensor.
+      Observation transforms (``ObservationNorm``, ``VecNorm``, ``ClipTransform``,
+      ``DoubleToFloat``, ...) rewrite it freely: the dynamics and rewards stay those of the
+      raw environment.
     - ``action_noise`` [*bs, n]: a standard-normal ε drawn by the environment at each reset and
       step; :class:`~torch_lq.modules.GaussianLinearPolicy` samples u = −Kx + Lε with it, so the
       environment's seed alone fixes every draw of a rollout.
@@ -70,9 +82,14 @@ class LQEnv(EnvBase):
       ``TransformedEnv(env, StepCounter(max_steps=l))`` or with a collector's
       ``max_frames_per_traj``.
 
+    ``state`` and ``diverged`` are also the environment's ``state_spec`` (what ``step`` reads
+    besides the action), so ``SerialEnv`` and ``ParallelEnv`` carry them to their workers.
+    A step whose input has no ``state`` (e.g. ``env.rand_step()`` with no tensordict) starts
+    from a fresh x0, as if the environment had just been reset.
+
     Reset: x0 = F z with F Fᵀ = X0 (Cholesky, or an eigen square root when X0 is singular)
-    and z drawn from ``noise``.  A given initial state is passed in the reset tensordict with
-    ``set_state=True``: ``env.reset(TensorDict(observation=x0, batch_size=env.batch_size),
+    and z drawn from ``noise``.  A given initial state is passed (as a float ``observation``)
+    in the reset tensordict with ``set_state=True``: ``env.reset(TensorDict(observation=x0, batch_size=env.batch_size),
     set_state=True)`` or ``env.rollout(l, policy, tensordict=td, set_state=True)``
     (the random x0 is still drawn and discarded, so the noise stream does not depend on it).
     Partial resets through a ``"_reset"`` mask [*bs, 1] leave the other trajectories untouched.
@@ -81,7 +98,7 @@ class LQEnv(EnvBase):
     :attr:`divergence_threshold` (finfo(dtype).max^¼: about 4e9 in float32 and 1e77 in float64)
     is flagged in ``diverged``; from that step on its reward is −inf and its state stays at the
     last value, so a rollout of an unstable gain yields an infinite cost, never NaN.  A NaN or
-    infinite state or action passed in raises a ValueError naming the key.
+    infinite initial state or action passed in raises a ValueError naming the key.
 
     Seeding: the environment owns a ``torch.Generator`` on its device; ``set_seed(s)``
     reseeds it, and two environments with the same seed and the same policy produce
@@ -117,10 +134,11 @@ class LQEnv(EnvBase):
         self.system = system.to(device=self.device, dtype=dtype or system.dtype)
         self.noise, self.common_random_numbers = noise, common_random_numbers
         self._threshold = torch.finfo(self.system.dtype).max ** 0.25
+        self._state_dtype = _STATE_STORAGE[self.system.dtype]
         self._register_matrices(self.system)
         bs = self.batch_size
-        self._shapes = {"observation": torch.Size((*bs, self.state_dim)), "action": torch.Size((*bs, self.action_dim)),
-                        "flag": torch.Size((*bs, 1))}
+        self._shapes = {"observation": torch.Size((*bs, self.state_dim)), "state": torch.Size((*bs, self.state_dim)),
+                        "action": torch.Size((*bs, self.action_dim)), "diverged": torch.Size((*bs, 1))}
         self._make_spec()
         self.set_seed(seed)
 
@@ -152,18 +170,27 @@ class LQEnv(EnvBase):
         self.register_buffer("initial_factor", _psd_factor(s.X0))
 
     def _make_spec(self) -> None:
-        bs, dtype = self.batch_size, self.system.dtype
+        bs, dtype, device = self.batch_size, self.system.dtype, self.device
+        state = Composite(state=Unbounded((*bs, self.state_dim), dtype=self._state_dtype, device=device),
+                          diverged=Categorical(2, (*bs, 1), dtype=torch.bool, device=device), shape=bs, device=device)
         self.observation_spec = Composite(
-            observation=Unbounded((*bs, self.state_dim), dtype=dtype, device=self.device),
-            action_noise=Unbounded((*bs, self.action_dim), dtype=dtype, device=self.device),
-            diverged=Categorical(2, (*bs, 1), dtype=torch.bool, device=self.device),
-            shape=bs, device=self.device)
+            observation=Unbounded((*bs, self.state_dim), dtype=dtype, device=device),
+            action_noise=Unbounded((*bs, self.action_dim), dtype=dtype, device=device),
+            **state, shape=bs, device=device)
+        self.state_spec = state.clone()
         self.action_spec = Unbounded((*bs, self.action_dim), dtype=dtype, device=self.device)
         self.reward_spec = Unbounded((*bs, 1), dtype=dtype, device=self.device)
 
     @property
     def dtype(self) -> torch.dtype:
         return self.system.dtype
+
+    def state_of(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The exact state x [*bs, m] (the environment's dtype) of a tensordict's ``state`` entry.
+
+        A view of the same memory, whatever transforms did to the ``observation``.
+        """
+        return tensordict.get("state").view(self.dtype)
 
     @property
     def noise_dim(self) -> int:
@@ -248,9 +275,9 @@ class LQEnv(EnvBase):
         reward = ((xu @ self.reward_matrix) * xu) @ self.ones_column
         return x_next, reward
 
-    def _check_input(self, key: str, value: torch.Tensor | None, width: int, name: str) -> None:
-        expected = self._shapes[key]
-        if value.__class__ is torch.Tensor and value.shape == expected and value.dtype == self.dtype:
+    def _check_input(self, key: str, value: torch.Tensor | None, name: str, dtype: torch.dtype | None = None) -> None:
+        expected, dtype = self._shapes[key], dtype or self.dtype
+        if value.__class__ is torch.Tensor and value.shape == expected and value.dtype == dtype:
             return                                                  # the fast path of every step
         expected = tuple(expected)
         if value is None:
@@ -259,15 +286,27 @@ class LQEnv(EnvBase):
         if not isinstance(value, torch.Tensor):
             raise TypeError(f"{key!r} must be a tensor of shape {expected}, got {type(value).__name__}")
         if value.shape != expected:
-            raise ValueError(f"{key!r} must have shape [*batch_size, {width}] = {expected}, got {tuple(value.shape)}")
-        if value.dtype != self.dtype:
-            raise TypeError(f"{key!r} must have dtype {self.dtype} (the environment's dtype), got {value.dtype}")
+            raise ValueError(f"{key!r} must have shape [*batch_size, {expected[-1]}] = {expected}, "
+                             f"got {tuple(value.shape)}")
+        if value.dtype != dtype:
+            raise TypeError(f"{key!r} must have dtype {dtype} ({name}), got {value.dtype}")
+
+    def _read_state(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(x, diverged) from the input's ``state``/``diverged``; a fresh x0 when ``state`` is absent."""
+        bits = tensordict.get("state", None)
+        if bits is None:
+            return self.draw_initial_state(), None
+        self._check_input("state", bits, f"x stored bit for bit in {self._state_dtype}, as LQEnv writes it",
+                          self._state_dtype)
+        diverged = tensordict.get("diverged", None)
+        if diverged is not None:
+            self._check_input("diverged", diverged, "the divergence flags", torch.bool)
+        return bits.view(self.dtype), diverged
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        x, u = tensordict.get("observation", None), tensordict.get("action", None)
-        self._check_input("observation", x, self.state_dim, "the state x")
-        self._check_input("action", u, self.action_dim, "the input u")
-        diverged = tensordict.get("diverged", None)
+        x, diverged = self._read_state(tensordict)
+        u = tensordict.get("action", None)
+        self._check_input("action", u, "the input u")
         x_next, reward = self.step_tensors(x, u, self.draw_noise())
         bad = (x_next.abs() <= self._threshold).all(-1, keepdim=True).logical_not_()   # NaN counts as bad
         if diverged is not None:
@@ -276,24 +315,23 @@ class LQEnv(EnvBase):
             self._check_finite_where(bad if diverged is None else bad & ~diverged, x=x, u=u)
             x_next = torch.where(bad, x, x_next)
             reward = reward.masked_fill(bad, -math.inf)
-        return self._output(observation=x_next, action_noise=self.draw_action_noise(), diverged=bad, reward=reward)
+        return self._output(x_next, diverged=bad, reward=reward)
 
-    def _output(self, **entries: torch.Tensor) -> TensorDict:
-        """The step/reset output with done = terminated = False (one shared tensor, as TorchRL's _complete_done does).
-
-        Every entry is built here with the batch shape, dtype and device of the specs, so the
-        validation of the public TensorDict constructor (≈10 µs per step) is skipped, as
-        TorchRL's own GymLikeEnv does.
-        """
-        done = torch.zeros(self._shapes["flag"], dtype=torch.bool, device=self.device)
-        return TensorDict._new_unsafe(dict(entries, done=done, terminated=done), batch_size=self.batch_size,
-                                      device=self.device)
+    def _output(self, x: torch.Tensor, **entries: torch.Tensor) -> TensorDict:
+        """The step/reset output: ``state`` (x's bits), ``observation`` (a copy of x for the agent),
+        a fresh ``action_noise``, ``entries``, and done = terminated = False (two tensors)."""
+        flag = self._shapes["diverged"]
+        done = torch.zeros(flag, dtype=torch.bool, device=self.device)
+        terminated = torch.zeros(flag, dtype=torch.bool, device=self.device)
+        return TensorDict(dict(entries, state=x.view(self._state_dtype), observation=x.clone(),
+                               action_noise=self.draw_action_noise(), done=done, terminated=terminated),
+                          batch_size=self.batch_size, device=self.device)
 
     @staticmethod
     def _check_finite_where(rows: torch.Tensor, *, x: torch.Tensor, u: torch.Tensor) -> None:
         """NaN/inf inputs (as opposed to a state that grew too large) in newly flagged rows are errors."""
         rows = rows.squeeze(-1)
-        for key, value in (("observation", x), ("action", u)):
+        for key, value in (("state", x), ("action", u)):
             if not torch.isfinite(value[rows]).all():
                 raise ValueError(f"{key!r} has NaN or infinite entries; LQEnv needs a finite {key} of shape "
                                  f"{tuple(value.shape)}")
@@ -303,12 +341,12 @@ class LQEnv(EnvBase):
         x0 = self.draw_initial_state()
         if set_state:
             given = tensordict.get("observation", None) if tensordict is not None else None
-            self._check_input("observation", given, self.state_dim, "the initial state x0 when set_state=True")
+            self._check_input("observation", given, "the initial state x0 when set_state=True")
             if not torch.isfinite(given).all():
                 raise ValueError("'observation' has NaN or infinite entries; the initial state must be finite")
             x0 = given.clone()
-        diverged = torch.zeros(self._shapes["flag"], dtype=torch.bool, device=self.device)
-        return self._output(observation=x0, action_noise=self.draw_action_noise(), diverged=diverged)
+        diverged = torch.zeros(self._shapes["diverged"], dtype=torch.bool, device=self.device)
+        return self._output(x0, diverged=diverged)
 
     def __repr__(self) -> str:
         return (f"LQEnv(state_dim={self.state_dim}, action_dim={self.action_dim}, batch_size={tuple(self.batch_size)}, "

@@ -11,7 +11,11 @@ value of the parameters.  The sampled action and its log-density are
     u = −Kx + L ε,   log π(u|x) = −½|ε|² − Σ_i log L_ii − (n/2) log 2π,   ε ~ N(0, I_n),
 
 computed from ε rather than by solving with L, so that the log-density stays finite for
-extreme raw parameters.
+extreme raw parameters.  These formulas live in the pure-tensor static methods
+:meth:`GaussianLinearPolicy.mean_tensors`, :meth:`~GaussianLinearPolicy.sample_tensors`,
+:meth:`~GaussianLinearPolicy.log_normalizer` and :meth:`~GaussianLinearPolicy.log_prob_tensors`,
+which both :meth:`~GaussianLinearPolicy.forward` and the SB-RPG collector's hot loop call: one
+source of truth for how the policy acts.
 """
 from __future__ import annotations
 
@@ -84,6 +88,9 @@ class GaussianLinearPolicy(TensorDictModuleBase):
     A policy with no population dims takes stacked parameters through tensordict, e.g.
     ``with params.unsqueeze(1).to_module(policy): env.rollout(...)``.
 
+    ``in_keys`` is ``[in_key, noise_key]`` (``[in_key]`` when ``noise_key`` is None), so anything
+    that selects a policy's inputs by ``in_keys`` keeps the common random numbers.
+
     Forward reads ``in_key`` (and ``noise_key`` if present) and writes ``loc`` = −Kx,
     ``action`` and the log-density under :attr:`log_prob_key` (``"action_log_prob"``, or
     ``"sample_log_prob"`` when tensordict's ``composite_lp_aggregate()`` is set at construction).
@@ -113,7 +120,7 @@ class GaussianLinearPolicy(TensorDictModuleBase):
         self.in_key, self.noise_key, self.generator = in_key, noise_key, generator
         self._factor_cache: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self.log_prob_key = "sample_log_prob" if composite_lp_aggregate(nowarn=True) else "action_log_prob"
-        self.in_keys = [in_key]
+        self.in_keys = [in_key] if noise_key is None else [in_key, noise_key]
         self.out_keys = ["loc", "action", self.log_prob_key]
 
     @staticmethod
@@ -224,7 +231,7 @@ class GaussianLinearPolicy(TensorDictModuleBase):
                 and cache[0].dtype == L_raw.dtype and torch.equal(cache[0], L_raw)):
             return cache[1], cache[2]
         L = self.raw_to_cholesky(L_raw)
-        log_norm = L_raw.diagonal(dim1=-2, dim2=-1).sum(-1) + 0.5 * self.action_dim * _LOG_2PI
+        log_norm = self.log_normalizer(L_raw.diagonal(dim1=-2, dim2=-1))
         self._factor_cache = (L_raw.detach().clone(), L, log_norm) if cacheable else None
         return L, log_norm
 
@@ -238,11 +245,38 @@ class GaussianLinearPolicy(TensorDictModuleBase):
                              f"got {tuple(x.shape)}")
         return x
 
+    # ------------------------------------------------------------------ the policy as pure tensor functions
+    @staticmethod
+    def mean_tensors(x: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        """The mean −Kx [..., n] of x [..., m] under K [n, m] (one GEMM) or [..., n, m] (broadcast)."""
+        if K.ndim == 2:
+            return x @ (-K).mT
+        return (x.unsqueeze(-2) @ (-K).mT).squeeze(-2)
+
+    @staticmethod
+    def sample_tensors(loc: torch.Tensor, noise: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tensor:
+        """The action u = loc + Lε [..., n] from ε [..., n] and L [n, n] or [..., n, n] (docs/theory.md §1)."""
+        if scale_tril.ndim == 2:
+            return loc + noise @ scale_tril.mT
+        return loc + (scale_tril @ noise.unsqueeze(-1)).squeeze(-1)
+
+    @staticmethod
+    def log_normalizer(log_diagonal: torch.Tensor) -> torch.Tensor:
+        """Σ_i log L_ii + (n/2) log 2π [...] from log L_ii [..., n].
+
+        :meth:`forward` passes ``diag(L_raw)`` (exactly log L_ii, finite even where exp underflows);
+        a caller holding only L passes ``L.diagonal(dim1=-2, dim2=-1).abs().log()``.
+        """
+        return log_diagonal.sum(-1) + 0.5 * log_diagonal.shape[-1] * _LOG_2PI
+
+    @staticmethod
+    def log_prob_tensors(noise: torch.Tensor, log_normalizer: torch.Tensor) -> torch.Tensor:
+        """log π(u|x) = −½|ε|² − log_normalizer [...] of u = −Kx + Lε, from ε [..., n] (docs/theory.md §1)."""
+        # −½|ε|² as a matrix-vector product: much faster on CPU than a sum over a short last dim
+        return (noise * noise) @ noise.new_full((noise.shape[-1],), -0.5) - log_normalizer
+
     def _mean(self, x: torch.Tensor) -> torch.Tensor:
-        """−Kx; one GEMM when K has no population dims, a broadcast batched matmul otherwise."""
-        if self.K.ndim == 2:
-            return x @ (-self.K).mT
-        return (x.unsqueeze(-2) @ (-self.K).mT).squeeze(-2)
+        return self.mean_tensors(x, self.K)
 
     def _noise(self, td: TensorDictBase, loc: torch.Tensor) -> torch.Tensor:
         eps = td.get(self.noise_key, None) if self.noise_key is not None else None
@@ -256,13 +290,11 @@ class GaussianLinearPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write ``loc``, ``action`` and the log-density of the action (see the class docstring)."""
         loc = self._mean(self._observation(tensordict))
-        n = self.action_dim
         L, log_norm = self._factor()
         if interaction_type() in _SAMPLING:
             eps = self._noise(tensordict, loc)
-            action = loc + (eps @ L.mT if L.ndim == 2 else (L @ eps.unsqueeze(-1)).squeeze(-1))
-            # −½|ε|² as a matrix-vector product: much faster on CPU than a sum over a short last dim
-            log_prob = (eps * eps) @ eps.new_full((n,), -0.5) - log_norm
+            action = self.sample_tensors(loc, eps, L)
+            log_prob = self.log_prob_tensors(eps, log_norm)
         else:
             action = loc
             log_prob = (-log_norm).expand(loc.shape[:-1])
