@@ -118,7 +118,7 @@ class TestRPGLoss:
         K0, Sigma0 = _stabilising_start(random_system)
         Ks, Sigmas = torch.stack([K0, 0.8 * K0]), torch.stack([Sigma0, 0.5 * Sigma0])
         pop = _policy(Ks, Sigmas)
-        out = RPGLoss(pop, random_system)()
+        out = RPGLoss(pop, random_system, reduction="sum")()
         out["loss_objective"].backward()
         assert out["cost"].shape == (2,)
         for i in range(2):

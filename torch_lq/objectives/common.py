@@ -1,25 +1,37 @@
-"""The base of the exact (model-based) losses: a policy, the system and optionally the optimum f*."""
+"""The base of the exact (model-based) losses: a policy, the system, optionally f*, and the reduction."""
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
+from typing import Iterator
 
 import torch
-from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict import TensorDict, TensorDictParams
 from torchrl.objectives import LossModule
 
 from torch_lq import exact
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
-__all__ = ["ModelBasedLoss"]
+__all__ = ["ModelBasedLoss", "REDUCTIONS"]
+
+#: The accepted ``reduction`` values, TorchRL's: mean (default) or sum over the population, or none.
+REDUCTIONS = ("mean", "sum", "none")
 
 
 class ModelBasedLoss(LossModule):
-    """Base of the exact (model-based) losses: a policy, the system, and optionally f*.
+    """Base of the exact (model-based) losses: a policy, the system, optionally f*, and a reduction.
 
     The policy's Parameters are registered with ``convert_to_functional`` under
     ``actor_network_params`` (the same Parameter objects, so optimisers built on
-    ``policy.parameters()`` or ``loss.parameters()`` act on the policy itself).
+    ``policy.parameters()`` or ``loss.parameters()`` act on the policy itself).  ``forward``
+    reads K and L_raw through these functional params, put into ``actor_network`` with
+    ``actor_network_params.to_module``, as TorchRL's losses do: a loss whose params are swapped
+    (``with other.to_module(loss): loss()``) evaluates the other policy.
+
+    ``loss_objective`` is reduced over the population dims [*pop] of the policy as in TorchRL
+    (``reduction``: "mean" by default, "sum", or "none" for one loss per member, shape [*pop]);
+    without population dims the three agree.  The diagnostics always have shape [*pop].
     """
 
     actor_network: GaussianLinearPolicy
@@ -31,10 +43,11 @@ class ModelBasedLoss(LossModule):
         """The model-based losses read no tensordict entries; nothing to configure."""
 
     default_value_estimator = None
-    in_keys: list = []
+    #: The detached diagnostics that ``forward`` returns besides ``loss_objective`` (and ``optimality_gap``).
+    _diagnostic_keys: tuple[str, ...] = ()
 
     def __init__(self, policy: GaussianLinearPolicy, system: LQSystem, *,
-                 optimum: float | exact.RiccatiSolution | None = None) -> None:
+                 optimum: float | exact.RiccatiSolution | None = None, reduction: str = "mean") -> None:
         if not isinstance(policy, GaussianLinearPolicy):
             raise TypeError(f"policy must be a GaussianLinearPolicy, got {type(policy).__name__}")
         if not isinstance(system, LQSystem):
@@ -44,18 +57,44 @@ class ModelBasedLoss(LossModule):
                              f"needs [*pop, n, m] = [*pop, {system.action_dim}, {system.state_dim}]")
         if policy.K.dtype != system.dtype:
             raise TypeError(f"policy dtype {policy.K.dtype} differs from the system's {system.dtype}")
+        if reduction not in REDUCTIONS:
+            raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
         super().__init__()
         self.convert_to_functional(policy, "actor_network")
         self.system = system
+        self.reduction = reduction
         if isinstance(optimum, exact.RiccatiSolution):
             optimum = optimum.cost
         if optimum is not None and not isinstance(optimum, (int, float)):
             raise TypeError(f"optimum must be a float, a RiccatiSolution or None, got {type(optimum).__name__}")
         self.optimal_cost = None if optimum is None else float(optimum)
 
-    def _policy_parameters(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The policy's (K, L_raw) Parameters."""
-        return self.actor_network_params["K"], self.actor_network_params["L_raw"]
+    @property
+    def in_keys(self) -> list:
+        """None: the model-based losses read nothing from the tensordict."""
+        return []
+
+    @property
+    def out_keys(self) -> list[str]:
+        """The keys ``forward`` returns: ``loss_objective``, the diagnostics, and ``optimality_gap`` iff f* is known."""
+        gap = [] if self.optimal_cost is None else ["optimality_gap"]
+        return ["loss_objective", *self._diagnostic_keys, *gap]
+
+    @contextlib.contextmanager
+    def _policy_parameters(self) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        """The (K, L_raw) of ``actor_network_params``, read from ``actor_network`` under ``to_module``."""
+        with self.actor_network_params.to_module(self.actor_network):
+            yield self.actor_network.K, self.actor_network.L_raw
+
+    def _reduce_population(self, loss: torch.Tensor) -> torch.Tensor:
+        """The per-member loss [*pop] reduced by ``self.reduction`` (mean, sum or none).
+
+        Not ``LossModule._reduce_loss``: that one also applies validity masks found in the input
+        tensordict, which these losses ignore (their dims are the policy's population, not a batch).
+        """
+        if self.reduction == "mean":
+            return loss.mean()
+        return loss.sum() if self.reduction == "sum" else loss
 
     def _add_gap(self, out: TensorDict, f: torch.Tensor) -> TensorDict:
         """Add ``optimality_gap`` = f − f* when f* is known."""

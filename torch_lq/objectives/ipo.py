@@ -28,8 +28,13 @@ class IPOLoss(ModelBasedLoss):
     step *is* the policy-iteration update (lr ∈ (0, 1): a damped update in the raw
     parameters).  It converges quadratically to the Riccati optimum from any admissible K.
 
-    With population dims, the loss sums over the population.  Output keys (detached but
-    ``loss_objective``): ``cost`` f(K, Σ) at the current policy, ``spectral_radius`` ρ(γ𝓛_K),
+    With population dims [*pop], ``loss_objective`` reduces the members' regression losses over
+    the population (``reduction``, TorchRL's convention): with "mean" (default) each member's
+    gradient is 1/N of its own (N = the population size), so SGD(lr=1) is a damped step with
+    factor 1/N in the raw parameters, and lr=N the full update; with "sum" SGD(lr=1) moves every
+    member by its own policy-iteration step (what ``train_ipo``'s single policy gets under any
+    reduction); with "none" the loss has shape [*pop].  Output keys (detached but
+    ``loss_objective``, shape [*pop]): ``cost`` f(K, Σ) at the current policy, ``spectral_radius`` ρ(γ𝓛_K),
     ``step_norm_K`` ‖K⁺ − K‖_F, ``step_norm_Sigma`` ‖Σ⁺ − Σ‖_F, ``K_target``, ``Sigma_target``,
     and ``optimality_gap`` f − f* when ``optimum`` was given.
 
@@ -37,6 +42,7 @@ class IPOLoss(ModelBasedLoss):
         policy: the policy (Parameters shared, not copied).
         system: the LQ system; needs τ > 0 (Σ⁺ = (τ/2)M⁻¹ must be positive definite).
         optimum: f* as a float or :class:`~torch_lq.exact.RiccatiSolution` (optional).
+        reduction: "mean" (default), "sum" or "none" over the population (above).
 
     Raises:
         ValueError: τ = 0.
@@ -55,35 +61,35 @@ class IPOLoss(ModelBasedLoss):
         1.0082251176
     """
 
-    out_keys = ["loss_objective", "cost", "spectral_radius", "step_norm_K", "step_norm_Sigma", "K_target",
-                "Sigma_target", "optimality_gap"]
+    _diagnostic_keys = ("cost", "spectral_radius", "step_norm_K", "step_norm_Sigma", "K_target", "Sigma_target")
 
     def __init__(self, policy: GaussianLinearPolicy, system: LQSystem, *,
-                 optimum: float | exact.RiccatiSolution | None = None) -> None:
-        super().__init__(policy, system, optimum=optimum)
+                 optimum: float | exact.RiccatiSolution | None = None, reduction: str = "mean") -> None:
+        super().__init__(policy, system, optimum=optimum, reduction=reduction)
         if not system.tau > 0:
             raise ValueError(f"IPO needs tau > 0 (its covariance update Σ = (τ/2)M⁻¹), got tau={system.tau}")
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         """The policy-iteration targets and the regression loss towards them (tensordict ignored)."""
-        K, L_raw = self._policy_parameters()
         system = self.system
-        with torch.no_grad():
-            L = GaussianLinearPolicy.raw_to_cholesky(L_raw)
-            Sigma = L @ L.mT
-            rho = exact.spectral_radius(system, K)
-            P = exact.value_matrix(system, K)                    # raises UnstableGainError
-            f = (P @ system.X0).diagonal(dim1=-2, dim2=-1).sum(-1) + exact.q_value(system, K, Sigma, P)
-            K_target = exact.optimal_gain(system, P)
-            Sigma_target = 0.5 * system.tau * torch.linalg.inv(exact.control_curvature(system, P))
-            Sigma_target = (Sigma_target + Sigma_target.mT) / 2
-            L_raw_target = GaussianLinearPolicy.cholesky_to_raw(torch.linalg.cholesky(Sigma_target))
-        loss = 0.5 * ((K - K_target) ** 2).sum() + 0.5 * ((L_raw - L_raw_target) ** 2).sum()
+        with self._policy_parameters() as (K, L_raw):
+            with torch.no_grad():
+                L = GaussianLinearPolicy.raw_to_cholesky(L_raw)
+                Sigma = L @ L.mT
+                rho = exact.spectral_radius(system, K)
+                P = exact.value_matrix(system, K)                    # raises UnstableGainError
+                f = (P @ system.X0).diagonal(dim1=-2, dim2=-1).sum(-1) + exact.q_value(system, K, Sigma, P)
+                K_target = exact.optimal_gain(system, P)
+                Sigma_target = 0.5 * system.tau * torch.linalg.inv(exact.control_curvature(system, P))
+                Sigma_target = (Sigma_target + Sigma_target.mT) / 2
+                L_raw_target = GaussianLinearPolicy.cholesky_to_raw(torch.linalg.cholesky(Sigma_target))
+            loss = 0.5 * ((K - K_target) ** 2).sum((-2, -1)) + 0.5 * ((L_raw - L_raw_target) ** 2).sum((-2, -1))
+            step_norm_K = torch.linalg.matrix_norm(K_target - K.detach())
         out = TensorDict(
-            loss_objective=loss,
+            loss_objective=self._reduce_population(loss),
             cost=f,
             spectral_radius=rho,
-            step_norm_K=torch.linalg.matrix_norm(K_target - K.detach()),
+            step_norm_K=step_norm_K,
             step_norm_Sigma=torch.linalg.matrix_norm(Sigma_target - Sigma),
             K_target=K_target,
             Sigma_target=Sigma_target,

@@ -1,11 +1,8 @@
 """Regularised policy gradient (RPG, paper §3, eqs. (4)–(5)) as a TorchRL ``LossModule``."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
-from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from torchrl.objectives import LossModule
+from tensordict import TensorDict, TensorDictBase
 
 from torch_lq import exact
 from torch_lq.modules import GaussianLinearPolicy
@@ -33,8 +30,13 @@ class RPGLoss(ModelBasedLoss):
     :class:`torch_lq.optim.PolicyOptimizer`, which recovers ∇_Σ f from ``L_raw.grad`` and applies
     it exactly (SGD on the policy's own parameters also works, as plain gradient descent on L_raw).
 
-    With population dims [*pop] on the policy, ``loss_objective`` is Σ_pop f, so each member
-    receives its own gradient; the diagnostics then have shape [*pop].
+    With population dims [*pop] on the policy, ``loss_objective`` reduces the members' f over
+    the population (``reduction``, TorchRL's convention): with "mean" (default) each member's
+    gradient is 1/N of its own, N = the population size, so a :class:`PolicyOptimizer` step
+    moves every member by eq. (4)–(5) with step sizes η₁/N, η₂/N; with "sum" each member
+    receives exactly its own gradient (the eq. (4)–(5) step at η₁, η₂, what ``train_rpg``'s
+    single policy gets under any reduction); with "none" it has shape [*pop] (call
+    ``.sum().backward()`` for the "sum" step).  The diagnostics have shape [*pop].
 
     Output keys (all but ``loss_objective`` detached):
 
@@ -52,6 +54,7 @@ class RPGLoss(ModelBasedLoss):
         system: the LQ system.
         optimum: f* as a float or an :class:`~torch_lq.exact.RiccatiSolution` (optional).
         preconditioned: put ∇_K f S⁻¹ (default, eq. (4)) or ∇_K f in ``K.grad``.
+        reduction: "mean" (default), "sum" or "none" over the population (above).
 
     Raises (from forward):
         torch_lq.exact.UnstableGainError: the policy's K is not admissible (f = +inf).
@@ -69,33 +72,32 @@ class RPGLoss(ModelBasedLoss):
         True
     """
 
-    out_keys = ["loss_objective", "cost", "grad_norm_K", "grad_norm_Sigma", "decrease_rate_K",
-                "decrease_rate_Sigma", "spectral_radius", "optimality_gap"]
+    _diagnostic_keys = ("cost", "grad_norm_K", "grad_norm_Sigma", "decrease_rate_K", "decrease_rate_Sigma",
+                        "spectral_radius")
 
     def __init__(self, policy: GaussianLinearPolicy, system: LQSystem, *,
-                 optimum: float | exact.RiccatiSolution | None = None, preconditioned: bool = True) -> None:
-        super().__init__(policy, system, optimum=optimum)
+                 optimum: float | exact.RiccatiSolution | None = None, preconditioned: bool = True,
+                 reduction: str = "mean") -> None:
+        super().__init__(policy, system, optimum=optimum, reduction=reduction)
         if not isinstance(preconditioned, bool):
             raise TypeError(f"preconditioned must be a bool, got {type(preconditioned).__name__}")
         self.preconditioned = preconditioned
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         """f and its RPG surrogate at the policy's current parameters (the tensordict is ignored)."""
-        K_param, L_raw = self._policy_parameters()
-        system = self.system
-        with torch.no_grad():
-            K = K_param.detach()
-            L = GaussianLinearPolicy.raw_to_cholesky(L_raw.detach())
-            Sigma = L @ L.mT
-            rho = exact.spectral_radius(system, K)
-            ev = exact.evaluate_policy(system, K, Sigma)          # raises UnstableGainError
-            f, grad_K, G = ev.cost, ev.grad_K, ev.grad_Sigma      # f, ∇_K f = 2E_K S, ∇_Σ f
-            direction_K = 2 * ev.E if self.preconditioned else grad_K  # what K.grad receives
-        Sigma_theta = self.actor_network.raw_to_cholesky(L_raw)
-        Sigma_theta = Sigma_theta @ Sigma_theta.mT
-        surrogate = (direction_K * K_param).sum() + (G * Sigma_theta).sum()
+        with self._policy_parameters() as (K_param, L_raw):
+            with torch.no_grad():
+                K = K_param.detach()
+                L = GaussianLinearPolicy.raw_to_cholesky(L_raw.detach())
+                Sigma = L @ L.mT
+                rho = exact.spectral_radius(self.system, K)
+                ev = exact.evaluate_policy(self.system, K, Sigma)      # raises UnstableGainError
+                f, grad_K, G = ev.cost, ev.grad_K, ev.grad_Sigma       # f, ∇_K f = 2E_K S, ∇_Σ f
+                direction_K = 2 * ev.E if self.preconditioned else grad_K  # what K.grad receives
+            L_theta = self.actor_network.raw_to_cholesky(L_raw)
+            surrogate = (direction_K * K_param).sum((-2, -1)) + (G * (L_theta @ L_theta.mT)).sum((-2, -1))
         out = TensorDict(
-            loss_objective=f.sum() + (surrogate - surrogate.detach()),
+            loss_objective=self._reduce_population(f + (surrogate - surrogate.detach())),
             cost=f,
             grad_norm_K=torch.linalg.matrix_norm(grad_K),
             grad_norm_Sigma=torch.linalg.matrix_norm(G),
