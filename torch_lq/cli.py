@@ -18,7 +18,7 @@ from typing import Any, Sequence
 
 import torch
 
-from torch_lq import exact
+from torch_lq import errors, exact
 from torch_lq.system import LQSystem
 
 __all__ = ["main", "load_system", "load_policy"]
@@ -135,38 +135,62 @@ def _cmd_simulate(args: argparse.Namespace) -> dict:
 
 
 def _cmd_train(args: argparse.Namespace) -> dict:
-    from torch_lq.trainers.api import train
+    from torch_lq.trainers.api import ALGORITHMS, prepare
 
     system = load_system(args.system)
     K0, Sigma0 = load_policy(args.init, system) if args.init else (None, None)
-    start = time.perf_counter()
+    entry = ALGORITHMS[args.algo]
     options = {}
-    if args.algo == "sbrpg" and args.paper_settings:
+    if args.paper_settings:
+        if args.algo != "sbrpg":
+            raise UsageError(f"python -m torch_lq train: --paper-settings does not apply to --algo {args.algo}")
         from torch_lq.trainers.sbrpg import PAPER_SETTINGS
 
         options.update(PAPER_SETTINGS)
-    options.update({k: v for k, v in dict(iterations=args.iterations, lr_K=args.lr_K, lr_Sigma=args.lr_Sigma,
-                                          line_search=args.line_search or None, rollouts=args.rollouts,
-                                          horizon=args.horizon, radius=args.radius, estimator=args.estimator,
-                                          pullback=args.pullback).items() if v is not None})
-    result = train(system, args.algo, seed=args.seed, budget=args.budget if args.algo == "sbrpg" else None,
-                   K0=K0, Sigma0=Sigma0, options=options, progress=not args.json, out=args.out)
-    wall = time.perf_counter() - start
+    given = dict(iterations=args.iterations, lr_K=args.lr_K, lr_Sigma=args.lr_Sigma,
+                 line_search=args.line_search or None, rollouts=args.rollouts, horizon=args.horizon,
+                 radius=args.radius, estimator=args.estimator, pullback=args.pullback)
+    for name, value in given.items():
+        if value is not None and name not in entry.options:
+            raise UsageError(f"python -m torch_lq train: {_flag(name)} does not apply to --algo {args.algo}")
+    if args.budget is not None and not entry.takes_budget:
+        raise UsageError(f"python -m torch_lq train: --budget does not apply to --algo {args.algo} "
+                         f"(it runs for --iterations)")
+    options.update({k: v for k, v in given.items() if v is not None})
+    start = time.perf_counter()
+    try:
+        run = prepare(system, args.algo, seed=args.seed, budget=args.budget, K0=K0, Sigma0=Sigma0, options=options,
+                      progress=not args.json, out=args.out, resume=args.resume)
+    except (ValueError, TypeError) as err:      # every check of prepare(): a refused argument
+        raise UsageError(f"python -m torch_lq train: {err}") from None
+    result = run.execute()
     out = dict(K=result.K, Sigma=result.Sigma, cost=result.cost, optimal_cost=result.optimum.cost,
-               relative_error=result.relative_error, iterations=result.iterations, wall_s=wall)
-    if args.algo == "sbrpg":
+               relative_error=result.relative_error, admissible=result.admissible, iterations=result.iterations,
+               wall_s=time.perf_counter() - start)
+    if entry.takes_budget:
         out["env_steps"] = result.env_steps
+    if result.stopped is not None:
+        out["stopped"] = result.stopped
+    if not result.admissible:
+        raise _NotAdmissible(out, result.stopped)
+    if result.stopped is not None:
+        print(f"python -m torch_lq train: stopped early, returning the best policy it measured: {result.stopped}",
+              file=sys.stderr)
     return out
 
 
-def _write_curve(path: Path, history: list[dict]) -> None:
-    from torch_lq.trainers.common import HISTORY_COLUMNS
+class _NotAdmissible(Exception):
+    """The learner returned a policy that is not mean-square stabilising: its output, then exit status 3."""
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=HISTORY_COLUMNS, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(history)
+    def __init__(self, result: dict, stopped: str | None) -> None:
+        super().__init__("the returned policy is not mean-square stabilising (ρ(γ𝓛_K) ≥ 1, or K, Σ not finite, "
+                         "or Σ not positive definite): its cost is infinite"
+                         + (f" (the learner stopped early: {stopped})" if stopped else ""))
+        self.result = result
+
+
+def _flag(option: str) -> str:
+    return "--" + option.replace("_", "-")
 
 
 # ------------------------------------------------------------------------------------------ parser
@@ -188,6 +212,24 @@ def _positive_float(text: str) -> float:
     if not (value > 0 and math.isfinite(value)):
         raise argparse.ArgumentTypeError(f"expected a positive number, got {value}")
     return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2**63), got {text!r}") from None
+    if not 0 <= value < 2 ** 63:
+        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2**63), got {value}")
+    return value
+
+
+def _algorithm(text: str) -> str:
+    from torch_lq.trainers.api import ALGORITHMS
+
+    if text not in ALGORITHMS:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(sorted(ALGORITHMS))}, got {text!r}")
+    return text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -214,10 +256,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, metavar="POLICY", help="file with K (n×m) and Sigma (n×n)")
     p.add_argument("--rollouts", type=_positive_int, default=4096, help="number of trajectories N")
     p.add_argument("--steps", type=_positive_int, default=50, help="trajectory length L")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help="integer in [0, 2**63)")
 
     p = command("train", "train a Gaussian linear policy with RPG, IPO or SB-RPG", _cmd_train)
-    p.add_argument("--algo", required=True, choices=["rpg", "ipo", "sbrpg"])
+    p.add_argument("--algo", required=True, type=_algorithm, metavar="ALGO",
+                   help="rpg, ipo, sbrpg, or any algorithm registered with torch_lq.trainers.api.register_algorithm")
     p.add_argument("--iterations", type=_positive_int, help="iterations (rpg: 250, ipo: 10)")
     p.add_argument("--lr-K", dest="lr_K", type=_positive_float,
                    help="η₁ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised step, default 0.5)")
@@ -225,8 +268,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="η₂ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised step, default 0.5)")
     p.add_argument("--init", metavar="POLICY", help="initial policy file (default K = 0, Σ = 0.5·I)")
     p.add_argument("--line-search", action="store_true", help="rpg: Armijo backtracking on the exact cost")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", metavar="DIR", help="write the learning curve as DIR/<algo>_curve.csv")
+    p.add_argument("--seed", type=_seed, default=0, help="integer in [0, 2**63) (algorithms that draw samples)")
+    p.add_argument("--out", metavar="DIR",
+                   help="keep DIR current while training: DIR/<algo>_curve.csv (a row per iteration) and "
+                        "DIR/checkpoint.pt (every few seconds, at the end and on Ctrl-C)")
+    p.add_argument("--resume", metavar="DIR", help="continue the run checkpointed in DIR (same settings)")
     p.add_argument("--rollouts", type=_positive_int, help="sbrpg: perturbations M per iteration")
     p.add_argument("--horizon", type=_positive_int, help="sbrpg: rollout length l")
     p.add_argument("--radius", type=_positive_float, help="sbrpg: smoothing radius r (r₁ = r₂)")
@@ -234,23 +280,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pullback", choices=["cholesky", "paper"], help="sbrpg: Σ pull-back, default cholesky")
     p.add_argument("--paper-settings", action="store_true",
                    help="sbrpg: the paper's algorithm (one-point, ½L⁻¹ĝ pull-back, fixed η = 0.01, no averaging)")
-    p.add_argument("--budget", type=_positive_int, default=1_000_000, help="sbrpg: hard cap on environment steps")
+    p.add_argument("--budget", type=_positive_int,
+                   help="sbrpg: hard cap on environment steps (default 1000000)")
     from torch_lq.sweep.cli import add_sweep_commands  # sweep GRID, sweep-report DIR
     add_sweep_commands(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Exit status: 0 success, 2 refused (bad argument or input, or named numerical trouble; one stderr
+    line), 3 a training run returned a policy that is not mean-square stabilising (its output is still
+    printed), 130 interrupted (SIGINT/SIGTERM; the checkpoint in --out is current)."""
+    from torch_lq.errors import __all__ as error_names
+
+    library_errors = tuple(getattr(errors, name) for name in error_names)
+    command = "python -m torch_lq"
     try:
         args = build_parser().parse_args(argv)
+        command = f"python -m torch_lq {args.command}"
         torch.set_num_threads(args.threads)
         result = args.func(args)
     except UsageError as err:
         print(str(err), file=sys.stderr)
         return 2
-    except (exact.UnstableGainError, exact.ConvergenceError, ValueError, TypeError) as err:
-        print(f"python -m torch_lq {sys.argv[1] if len(sys.argv) > 1 else ''}: {type(err).__name__}: {err}".strip(),
-              file=sys.stderr)
+    except _NotAdmissible as err:
+        _emit(err.result, args.json)
+        print(f"{command}: {err}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt as err:
+        print(f"{command}: {err}" if str(err) else f"{command}: interrupted", file=sys.stderr)
+        return 130
+    except library_errors as err:
+        print(f"{command}: {type(err).__name__}: {err}", file=sys.stderr)
         return 2
     _emit(result, args.json)
     return 0

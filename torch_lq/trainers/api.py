@@ -8,7 +8,8 @@ registered later) to an :class:`Algorithm`: ``name``, ``trainer`` (the function)
 keyword arguments it accepts besides the common ones), ``takes_budget`` (its run length is a budget
 of environment steps), ``takes_seed`` (it draws random numbers), ``resumable`` (it drives a
 :class:`~torch_lq.trainers.recorder.Recorder`, so ``out`` is kept current and ``resume`` works) and a
-one-line ``description`` (the CLI's help).  Add one with :func:`register_algorithm`, from the module
+one-line ``description`` (the CLI's help) and an optional ``check`` (called by :func:`prepare` with the
+trainer's arguments; raises ValueError/TypeError for bad ones without training).  Add one with :func:`register_algorithm`, from the module
 that defines the trainer or here; the CLI's ``--algo`` choices are ``sorted(ALGORITHMS)``.
 
 **Trainer function.**  ``trainer(system, *, K0, Sigma0, progress, [seed], [budget], [recorder],
@@ -31,7 +32,9 @@ that defines the trainer or here; the CLI's ``--algo`` choices are ``sorted(ALGO
   every generator state included); at start, if ``recorder.state`` is not None, load it and continue
   from there, so that the resumed run ends with the same result, bit for bit, as an uninterrupted one.
 
-**train().**  ``train(system, algo, *, seed=0, budget=None, K0=None, Sigma0=None, options=None,
+**train().**  ``train(...)`` is ``prepare(...).execute()``; :func:`prepare` does every check and no
+training (the CLI reports its ValueError/TypeError as refused arguments, exit 2).
+``train(system, algo, *, seed=0, budget=None, K0=None, Sigma0=None, options=None,
 progress=False, out=None, resume=None)`` checks, before any work:
 
 - ``algo`` is registered (ValueError listing the registered names);
@@ -65,7 +68,7 @@ from torch_lq.system import LQSystem
 from torch_lq.trainers.common import TrainResult, check_seed, judge_admissible
 from torch_lq.trainers.recorder import Recorder, interrupt_handlers
 
-__all__ = ["Algorithm", "ALGORITHMS", "register_algorithm", "train", "COMMON_ARGUMENTS"]
+__all__ = ["Algorithm", "ALGORITHMS", "register_algorithm", "train", "prepare", "Run", "COMMON_ARGUMENTS"]
 
 #: Arguments every trainer takes (not ``options``).
 COMMON_ARGUMENTS = frozenset({"system", "K0", "Sigma0", "progress", "seed", "budget", "recorder"})
@@ -82,6 +85,7 @@ class Algorithm:
     takes_seed: bool
     resumable: bool
     description: str = ""
+    check: Callable[..., None] | None = None
 
 
 #: name -> :class:`Algorithm`; add to it with :func:`register_algorithm`.
@@ -89,8 +93,13 @@ ALGORITHMS: dict[str, Algorithm] = {}
 
 
 def register_algorithm(name: str, trainer: Callable[..., TrainResult], *, options, takes_budget: bool,
-                       takes_seed: bool, resumable: bool = False, description: str = "") -> Algorithm:
-    """Register ``trainer`` under ``name`` (ValueError if the name is taken or an option is a common argument)."""
+                       takes_seed: bool, resumable: bool = False, description: str = "",
+                       check: Callable[..., None] | None = None) -> Algorithm:
+    """Register ``trainer`` under ``name`` (ValueError if the name is taken or an option is a common argument).
+
+    ``check``, if given, is called by :func:`prepare` with the trainer's arguments (without ``progress``
+    and ``recorder``) and raises ValueError/TypeError for bad ones without training: then a caller
+    (the CLI) can tell a refused argument from a failure during the run."""
     if not isinstance(name, str) or not name.isidentifier():
         raise ValueError(f"algorithm name must be an identifier string, got {name!r}")
     if name in ALGORITHMS:
@@ -100,16 +109,17 @@ def register_algorithm(name: str, trainer: Callable[..., TrainResult], *, option
     if clash:
         raise ValueError(f"option {clash[0]!r} of algorithm {name!r} is a common argument of train(), not an option")
     ALGORITHMS[name] = entry = Algorithm(name, trainer, options, bool(takes_budget), bool(takes_seed),
-                                         bool(resumable), description)
+                                         bool(resumable), description, check)
     return entry
 
 
 def train(system: LQSystem, algo: str, *, seed: int = 0, budget: int | None = None, K0=None, Sigma0=None,
           options: dict | None = None, progress: bool = False, out=None, resume=None) -> TrainResult:
-    """Run algorithm ``algo`` on ``system`` (contract and checks: the module docstring).
+    """Run algorithm ``algo`` on ``system``: ``prepare(...).execute()`` (contract: the module docstring).
 
     Raises:
-        ValueError, TypeError: a bad argument, an option that does not apply, a bad ``out``/``resume``.
+        ValueError, TypeError: a bad argument, an option that does not apply, a bad ``out``/``resume``
+            (all raised by :func:`prepare`, before any work).
         torch_lq.errors.*: the trainer's numerical trouble (e.g. an inadmissible K0).
         torch_lq.trainers.recorder.TrainingInterrupted: SIGINT/SIGTERM (checkpoint written with ``out``).
 
@@ -119,6 +129,35 @@ def train(system: LQSystem, algo: str, *, seed: int = 0, budget: int | None = No
         >>> result.admissible, result.iterations
         (True, 5)
     """
+    return prepare(system, algo, seed=seed, budget=budget, K0=K0, Sigma0=Sigma0, options=options,
+                   progress=progress, out=out, resume=resume).execute()
+
+
+@dataclass
+class Run:
+    """A checked training run (from :func:`prepare`): :meth:`execute` does the work."""
+
+    entry: Algorithm
+    system: LQSystem
+    kwargs: dict
+    recorder: Recorder
+
+    def execute(self) -> TrainResult:
+        """Run the trainer (SIGINT/SIGTERM handled), judge the result exactly, write the final checkpoint."""
+        with interrupt_handlers(self.recorder, graceful=self.entry.resumable):
+            if self.entry.resumable:
+                result = self.entry.trainer(self.system, recorder=self.recorder, **self.kwargs)
+            else:
+                result = self.entry.trainer(self.system, **self.kwargs)
+                self.recorder.record_all(result.history)
+        result.admissible = judge_admissible(self.system, result.K, result.Sigma)
+        self.recorder.finish()
+        return result
+
+
+def prepare(system: LQSystem, algo: str, *, seed: int = 0, budget: int | None = None, K0=None, Sigma0=None,
+            options: dict | None = None, progress: bool = False, out=None, resume=None) -> Run:
+    """Every check of :func:`train` (ValueError/TypeError), and nothing else: no training yet."""
     entry = _algorithm(algo)
     if not isinstance(system, LQSystem):
         raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
@@ -131,23 +170,17 @@ def train(system: LQSystem, algo: str, *, seed: int = 0, budget: int | None = No
             raise ValueError(f"budget must be a positive integer number of environment steps, got {budget!r}")
     if resume is not None and not entry.resumable:
         raise ValueError(f"resume does not apply to algorithm {algo!r}: it does not write checkpoints")
-    settings = dict(system=system.to_dict(), algo=algo, seed=seed if entry.takes_seed else None, budget=budget,
-                    options=options, K0=K0, Sigma0=Sigma0)
-    recorder = Recorder(out, algo, settings, resume=resume)
-    kwargs = dict(K0=K0, Sigma0=Sigma0, progress=progress, **options)
+    kwargs = dict(K0=K0, Sigma0=Sigma0, **options)
     if entry.takes_seed:
         kwargs["seed"] = seed
     if entry.takes_budget and budget is not None:
         kwargs["budget"] = budget
-    with interrupt_handlers(recorder, graceful=entry.resumable):
-        if entry.resumable:
-            result = entry.trainer(system, recorder=recorder, **kwargs)
-        else:
-            result = entry.trainer(system, **kwargs)
-            recorder.record_all(result.history)
-    result.admissible = judge_admissible(system, result.K, result.Sigma)
-    recorder.finish()
-    return result
+    if entry.check is not None:
+        entry.check(system, **kwargs)
+    settings = dict(system=system.to_dict(), algo=algo, seed=seed if entry.takes_seed else None, budget=budget,
+                    options=options, K0=K0, Sigma0=Sigma0)
+    recorder = Recorder(out, algo, settings, resume=resume)
+    return Run(entry, system, dict(kwargs, progress=progress), recorder)
 
 
 def _algorithm(algo) -> Algorithm:
@@ -169,18 +202,24 @@ def _check_options(entry: Algorithm, options) -> dict:
 
 
 def _register_builtins() -> None:
-    from torch_lq.trainers.rpg import train_ipo, train_rpg
-    from torch_lq.trainers.sbrpg import DEFAULTS, train_sbrpg
+    from torch_lq.trainers.rpg import check_ipo, check_rpg, train_ipo, train_rpg
+    from torch_lq.trainers.sbrpg import DEFAULTS, check_sbrpg, train_sbrpg
 
     register_algorithm("rpg", train_rpg, options={"iterations", "lr_K", "lr_Sigma", "line_search"},
-                       takes_budget=False, takes_seed=False, resumable=True,
+                       takes_budget=False, takes_seed=False, resumable=True, check=check_rpg,
                        description="regularised policy gradient on the exact gradients (model-based)")
     register_algorithm("ipo", train_ipo, options={"iterations"}, takes_budget=False, takes_seed=False,
-                       resumable=True, description="policy iteration on the exact evaluation (model-based)")
-    register_algorithm("sbrpg", train_sbrpg,
-                       options={"rollouts", "horizon", "radius", "estimator", "pullback", *DEFAULTS} - {"budget"},
-                       takes_budget=True, takes_seed=True, resumable=True,
-                       description="sample-based RPG from rollouts only (model-free)")
+                       resumable=True, check=check_ipo,
+                       description="policy iteration on the exact evaluation (model-based)")
+    register_algorithm("sbrpg", train_sbrpg, options=set(DEFAULTS) - {"budget"}, takes_budget=True, takes_seed=True,
+                       resumable=True, check=check_sbrpg, description="sample-based RPG from rollouts only (model-free)")
+    from torch_lq.trainers.ce import CE_DEFAULTS, check_ce, train_ce
+    from torch_lq.trainers.lspi import LSPI_DEFAULTS, check_lspi, train_lspi
+
+    register_algorithm("ce", train_ce, options=set(CE_DEFAULTS), takes_budget=True, takes_seed=True, check=check_ce,
+                       description="certainty equivalence: identify the system from rollouts, solve its Riccati equation")
+    register_algorithm("lspi", train_lspi, options=set(LSPI_DEFAULTS), takes_budget=True, takes_seed=True,
+                       check=check_lspi, description="soft least-squares policy iteration (LSTD-Q) from rollouts only")
 
 
 _register_builtins()

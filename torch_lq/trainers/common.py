@@ -10,7 +10,7 @@ from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
 __all__ = ["initial_policy", "TrainResult", "progress_row", "log_metrics", "HISTORY_COLUMNS", "check_seed",
-           "judge_admissible"]
+           "judge_admissible", "compare_settings"]
 
 #: The columns of every history row (and of the CSV files written from it).
 HISTORY_COLUMNS = ("iteration", "env_steps", "cost", "abs_error", "rel_error", "K_error", "Sigma_error",
@@ -25,6 +25,8 @@ class TrainResult:
     ``env_steps`` counts environment transitions (zero for the model-based methods).
     ``admissible``: the returned policy judged exactly after the run (:func:`judge_admissible`; None
     until judged, for reporting only).  ``iterations``: the updates taken (rows after row 0).
+    ``stopped``: why the learner ended before its budget/iterations (e.g. divergence detected from
+    rollouts), None if it ran to the end.
     """
 
     K: torch.Tensor
@@ -34,6 +36,7 @@ class TrainResult:
     wall_s: float = 0.0
     optimum: exact.RiccatiSolution | None = None
     admissible: bool | None = None
+    stopped: str | None = None
 
     @property
     def iterations(self) -> int:
@@ -86,6 +89,37 @@ def check_seed(seed, name: str = "seed") -> int:
     return seed
 
 
+def compare_settings(saved, current, *, what: str, where: str = "") -> None:
+    """ValueError naming the first setting in which ``saved`` (from a checkpoint) differs from ``current``.
+
+    Dicts are compared key by key (in ``current``'s order, then keys only in ``saved``), tensors by
+    shape and value, everything else by type and ``==``."""
+    if isinstance(saved, dict) and isinstance(current, dict):
+        for key in list(current) + [k for k in saved if k not in current]:
+            if key not in saved or key not in current:
+                raise ValueError(f"{what}: setting {where + str(key)!r} is "
+                                 f"{'absent from' if key not in saved else 'only in'} the checkpoint")
+            compare_settings(saved[key], current[key], what=what, where=f"{where}{key}.")
+        return
+    if isinstance(saved, torch.Tensor) or isinstance(current, torch.Tensor):
+        same = isinstance(saved, torch.Tensor) and isinstance(current, torch.Tensor) and \
+            saved.shape == current.shape and torch.equal(saved.cpu(), current.detach().cpu())
+    elif isinstance(saved, (list, tuple)) and isinstance(current, (list, tuple)):
+        same = len(saved) == len(current)
+        for i, (a, b) in enumerate(zip(saved, current) if same else ()):
+            compare_settings(a, b, what=what, where=f"{where}{i}.")
+    else:
+        same = type(saved) is type(current) and saved == current
+    if not same:
+        raise ValueError(f"{what}: the checkpoint was written with {where[:-1] or 'settings'} = {_short(saved)}, "
+                         f"this run has {_short(current)}")
+
+
+def _short(value) -> str:
+    text = repr(value.tolist() if isinstance(value, torch.Tensor) else value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
 def log_metrics(logger, metrics: dict, step: int) -> None:
     """Send every metric but ``iteration`` to a ``torchrl.record.loggers`` logger (None: do nothing)."""
     if logger is None:
@@ -104,6 +138,11 @@ def initial_policy(system: LQSystem, K0=None, Sigma0=None) -> GaussianLinearPoli
     n, m, dtype = system.action_dim, system.state_dim, system.dtype
     K = torch.zeros(n, m, dtype=dtype, device=system.device) if K0 is None else K0
     Sigma = 0.5 * torch.eye(n, dtype=dtype, device=system.device) if Sigma0 is None else Sigma0
+    for name, value, shape in (("K0", K, (n, m)), ("Sigma0", Sigma, (n, n))):
+        got = tuple(value.shape) if isinstance(value, torch.Tensor) else None
+        if got is not None and got != shape:      # checked here, so a wrong K0 is not blamed on Σ
+            raise ValueError(f"{name} must have shape [{shape[0]}, {shape[1]}] for this system "
+                             f"(n = {n} actions, m = {m} states), got {list(got)}")
     policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype, device=system.device)
     if (policy.action_dim, policy.state_dim) != (n, m):
         raise ValueError(f"K0 must have shape [n, m] = [{n}, {m}], got {tuple(policy.K.shape)}")

@@ -30,7 +30,7 @@ from typing import Callable
 
 import torch
 
-from torch_lq.trainers.common import HISTORY_COLUMNS
+from torch_lq.trainers.common import HISTORY_COLUMNS, compare_settings
 
 __all__ = ["Recorder", "TrainingInterrupted", "interrupt_handlers", "CHECKPOINT_INTERVAL_S", "CHECKPOINT_NAME"]
 
@@ -64,7 +64,7 @@ class Recorder:
         self._last_save = time.monotonic()
         if resume is not None:
             saved = load_checkpoint(Path(resume) / CHECKPOINT_NAME)
-            _compare(saved["settings"], settings, "")
+            compare_settings(saved["settings"], settings, what="resume")
             self.state, self.history = saved["state"], list(saved["history"])
         if self.out is not None:
             self._rewrite_csv()
@@ -110,26 +110,31 @@ class Recorder:
         if self.out is None or self._state_fn is None:
             return
         data = dict(format=_FORMAT, settings=self.settings, history=self.history, state=self._state_fn())
-        fd, tmp = tempfile.mkstemp(prefix=".checkpoint-", suffix=".tmp", dir=self.out)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                torch.save(data, fh)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, self.checkpoint_path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
+        with _atomic(self.checkpoint_path, "wb") as fh:
+            torch.save(data, fh)
         self._last_save = time.monotonic()
 
     def _rewrite_csv(self) -> None:
-        fd, tmp = tempfile.mkstemp(prefix=".curve-", suffix=".tmp", dir=self.out)
-        with os.fdopen(fd, "w", newline="") as fh:
+        with _atomic(self.curve_path, "w", newline="") as fh:
             writer = _writer(fh)
             writer.writeheader()
             writer.writerows(_csv_row(row) for row in self.history)
-        os.replace(tmp, self.curve_path)
+
+
+@contextlib.contextmanager
+def _atomic(path: Path, mode: str, **kwargs):
+    """Write ``path`` whole or not at all: a temp file beside it, fsync, then ``os.replace``."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, mode, **kwargs) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -144,31 +149,6 @@ def load_checkpoint(path: Path) -> dict:
     if not isinstance(data, dict) or data.get("format") != _FORMAT or not {"settings", "history", "state"} <= set(data):
         raise ValueError(f"resume: {str(path)!r} is not a torch_lq checkpoint of format {_FORMAT}")
     return data
-
-
-def _compare(saved, current, where: str) -> None:
-    """ValueError naming the first setting in which the checkpoint differs from this run."""
-    if isinstance(saved, dict) and isinstance(current, dict):
-        for key in list(current) + [k for k in saved if k not in current]:
-            if key not in saved or key not in current:
-                raise ValueError(f"resume: the checkpoint's setting {where + str(key)!r} "
-                                 f"{'is absent' if key not in saved else 'is set'} there but "
-                                 f"{'set' if key in current else 'absent'} here")
-            _compare(saved[key], current[key], f"{where}{key}.")
-        return
-    if isinstance(saved, torch.Tensor) or isinstance(current, torch.Tensor):
-        same = isinstance(saved, torch.Tensor) and isinstance(current, torch.Tensor) and \
-            saved.shape == current.shape and torch.equal(saved.cpu(), current.detach().cpu())
-    else:
-        same = type(saved) is type(current) and saved == current
-    if not same:
-        raise ValueError(f"resume: the checkpoint was written with {where[:-1] or 'settings'} = {_short(saved)}, "
-                         f"this command has {_short(current)}")
-
-
-def _short(value) -> str:
-    text = repr(value.tolist() if isinstance(value, torch.Tensor) else value)
-    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _check_out(out) -> Path | None:

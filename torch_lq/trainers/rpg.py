@@ -29,7 +29,7 @@ from torch_lq.optim import PolicyOptimizer
 from torch_lq.system import LQSystem
 from torch_lq.trainers.common import TrainResult, initial_policy, log_metrics, progress_row
 
-__all__ = ["train_rpg", "train_ipo"]
+__all__ = ["train_rpg", "train_ipo", "check_rpg", "check_ipo"]
 
 #: Default step sizes η₁ = η₂ = 0.5 (the paper's system reaches 1e-9 relative error in about 190 iterations).
 DEFAULT_LR = 0.5
@@ -140,14 +140,34 @@ def train_ipo(system: LQSystem, *, iterations: int = 10, K0=None, Sigma0=None,
                   first_lrs=(1.0, 1.0), diverged="policy iteration produced an inadmissible gain")
 
 
+def check_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = DEFAULT_LR,
+              lr_Sigma: float | None = DEFAULT_LR, K0=None, Sigma0=None, line_search: bool = False) -> None:
+    """Every check of :func:`train_rpg`'s arguments, without training (ValueError/TypeError, UnstableGainError)."""
+    _check_iterations(iterations)
+    if not isinstance(line_search, bool):
+        raise TypeError(f"line_search must be True or False, got {line_search!r}")
+    PolicyOptimizer(initial_policy(system, K0, Sigma0), lr_K=DEFAULT_LR if lr_K is None else lr_K,
+                    lr_Sigma=DEFAULT_LR if lr_Sigma is None else lr_Sigma)
+
+
+def check_ipo(system: LQSystem, *, iterations: int = 10, K0=None, Sigma0=None) -> None:
+    """Every check of :func:`train_ipo`'s arguments, without training."""
+    _check_iterations(iterations)
+    IPOLoss(initial_policy(system, K0, Sigma0), system)
+
+
+def _check_iterations(iterations) -> None:
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"iterations must be a non-negative integer, got {iterations!r}")
+
+
 def _train(system: LQSystem, policy: GaussianLinearPolicy, optimizer: torch.optim.Optimizer,
            optimum: exact.RiccatiSolution, iterations: int, update: Callable[[int], tuple[dict, float, float]],
            logger, progress: bool, name: str, recorder, *, first_lrs: tuple[float, float], diverged: str) -> TrainResult:
     """The shared loop: row 0 (with the step sizes of the first update), then ``iterations`` calls of
     ``update`` with a row (and log entry) each; with a ``recorder``, every row recorded, a checkpoint
     offered after each iteration, and a resumed run continued from the recorder's state."""
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-        raise ValueError(f"iterations must be a non-negative integer, got {iterations!r}")
+    _check_iterations(iterations)
     start = time.perf_counter()
     if recorder is not None and recorder.state is not None:
         policy.load_state_dict(recorder.state["policy"])

@@ -36,15 +36,28 @@ the exact cost; never to choose a step):
   at that distance in M random directions (near convergence almost every step is that small).  A
   batch whose rollouts diverged (:class:`~torch_lq.objectives.sbrpg.DivergedRolloutError`) reverts
   the last accepted step and halves the scale.  Non-finite values never reach the parameters.
+- **Divergence, judged from rollouts alone.**  Every batch measures the cost of the current iterate
+  (its mean f̂).  The iterate with the lowest measured cost so far is the *trusted* one.  A batch
+  whose mean f̂ is not finite, exceeds the lowest by more than ``divergence_factor``·|lowest|, or a
+  run of more than ``max_retries`` consecutive diverged batches, ends the run: the trainer
+  returns the trusted iterate instead of the average (``TrainResult.stopped`` says why).  Nothing
+  here uses the model; whether the returned policy is really admissible is judged exactly after
+  the run, for reporting (``TrainResult.admissible``).  A horizon too short to see the dynamics
+  (e.g. l = 1) cannot reveal instability: that run ends with ``admissible = False``.
 - **Budget**: ``budget`` is a hard cap on environment steps (every transition of every rollout,
   tests included): an iteration starts only if its batch fits and a cost test runs only if it
-  fits (otherwise the step is not taken).
+  fits (otherwise the step is not taken).  A budget below one batch is refused up front.
+
+The batches come from iterating the collector (``for batch in collector``, as a TorchRL user
+would), so its hooks and ``update_policy_weights_()`` are part of the loop; the collector's own
+``total_frames`` is left unbounded because the budget also counts the cost tests' steps.
 
 The paper's own settings (one-point estimator, paper pull-back, fixed steps, no averaging, no
 probe) are :data:`PAPER_SETTINGS`: ``train_sbrpg(system, budget=..., **PAPER_SETTINGS)``.
 """
 from __future__ import annotations
 
+import copy
 import inspect
 import math
 import time
@@ -60,9 +73,10 @@ from torch_lq.errors import DivergedRolloutError, NonPositiveDefiniteError
 from torch_lq.objectives.sbrpg import SBRPGLoss
 from torch_lq.optim import PolicyOptimizer
 from torch_lq.system import LQSystem
-from torch_lq.trainers.common import TrainResult, initial_policy, log_metrics, progress_row
+from torch_lq.trainers.common import (TrainResult, check_seed, compare_settings, initial_policy, judge_admissible,
+                                      log_metrics, progress_row)
 
-__all__ = ["SBRPGTrainer", "train_sbrpg", "default_horizon", "STEP_RULES", "DEFAULTS", "PAPER_SETTINGS",
+__all__ = ["SBRPGTrainer", "train_sbrpg", "check_sbrpg", "DEFAULT_BUDGET", "default_horizon", "STEP_RULES", "DEFAULTS", "PAPER_SETTINGS",
            "HORIZON_TOLERANCE"]
 
 #: ``step_rule`` values: step sizes normalised by the estimated curvature, or fixed.
@@ -120,6 +134,8 @@ class SBRPGTrainer:
         max_increase: κ, the relative cost increase that counts as an explosion.
         max_retries: halvings tried per iteration before the step is skipped.
         control_variates: the loss's noise control variates (default: on for ``two_point``).
+        divergence_factor: a batch whose mean cost exceeds the lowest measured so far by more than
+            this times its magnitude ends the run (module docstring, *Divergence*).
         K0, Sigma0: initial policy (default K = 0, Σ = 0.5·I); K0 must be admissible (checked with the
             closed form by :func:`~torch_lq.trainers.rpg.initial_policy`, as in every trainer; the
             algorithm itself never uses it).
@@ -138,8 +154,8 @@ class SBRPGTrainer:
                  estimator: str = "two_point", pullback: str = "cholesky", step_rule: str = "normalized",
                  lr_K: float = 0.5, lr_Sigma: float = 0.5, decay: float = 0.75, decay_start: int = 20,
                  averaging: float | None = 2.0, curvature_ema: float = 0.1, probe_rollouts: int | None = None,
-                 max_increase: float = 0.25, max_retries: int = 10, control_variates: bool | None = None, K0=None,
-                 Sigma0=None, seed: int = 0) -> None:
+                 max_increase: float = 0.25, max_retries: int = 10, control_variates: bool | None = None,
+                 divergence_factor: float = 100.0, K0=None, Sigma0=None, seed: int = 0) -> None:
         if not isinstance(system, LQSystem):
             raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
         if step_rule not in STEP_RULES:
@@ -157,6 +173,8 @@ class SBRPGTrainer:
             raise ValueError(f"curvature_ema must lie in (0, 1], got {curvature_ema!r}")
         self.max_increase = _check_number("max_increase", max_increase)
         self.max_retries = _check_int("max_retries", max_retries, low=0)
+        self.divergence_factor = _check_number("divergence_factor", divergence_factor, allow_zero=False)
+        check_seed(seed)
         probe = max(1, self.rollouts // 4) if probe_rollouts is None else _check_int("probe_rollouts", probe_rollouts,
                                                                                      low=0)
         self.system = system
@@ -173,7 +191,21 @@ class SBRPGTrainer:
         self.loss = SBRPGLoss(self.policy, gamma=system.gamma, tau=system.tau, pullback=pullback,
                               control_variates=control_variates)
         self.optimizer = PolicyOptimizer(self.policy, lr_K=self.lr_K, lr_Sigma=self.lr_Sigma)
+        if self.budget < self.collector.frames_per_batch:
+            raise ValueError(f"budget={budget} is below one batch: the smallest budget that works is "
+                             f"{self.collector.frames_per_batch} environment steps ({crn_blocks(estimator)}·M·l with "
+                             f"M = {self.rollouts} rollouts, horizon l = {self.horizon})")
+        self.settings = dict(budget=self.budget, rollouts=self.rollouts, horizon=self.horizon, estimator=estimator,
+                             pullback=pullback, radius=list(self.collector.radius), step_rule=step_rule,
+                             lr_K=self.lr_K, lr_Sigma=self.lr_Sigma, decay=self.decay, decay_start=self.decay_start,
+                             averaging=self.averaging, curvature_ema=self.curvature_ema, probe_rollouts=probe,
+                             max_increase=self.max_increase, max_retries=self.max_retries,
+                             control_variates=bool(control_variates), divergence_factor=self.divergence_factor)
+        self._batches = iter(self.collector)
         self.iteration, self.probe_steps, self.scale, self.rejected = 0, 0, 1.0, 0
+        self.diverged_batches = 0
+        self.trusted: tuple[float, torch.Tensor, torch.Tensor] | None = None   # (lowest f̂, K, Σ there)
+        self.stopped: str | None = None
         self.curvature: torch.Tensor | None = None
         self.previous: tuple[torch.Tensor, torch.Tensor] | None = None     # (K, Σ) before the last step
         self.K_avg, self.Sigma_avg = self.policy.K.detach().clone(), self.policy.Sigma.detach().clone()
@@ -198,22 +230,56 @@ class SBRPGTrainer:
             return self.policy.K.detach().clone(), self.policy.Sigma.detach().clone()
         return self.K_avg.clone(), self.Sigma_avg.clone()
 
+    def returned_parameters(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The policy the run returns: the trusted iterate if divergence stopped it, else the average."""
+        if self.stopped is not None and self.trusted is not None:
+            return self.trusted[1].clone(), self.trusted[2].clone()
+        return self.averaged_parameters()
+
+    def _next_batch(self):
+        """The collector's next batch (a failed iteration step leaves a fresh iterator behind)."""
+        try:
+            return next(self._batches)
+        except BaseException:
+            self._batches = iter(self.collector)
+            raise
+
+    def _diverged(self, cost: float, K: torch.Tensor, Sigma: torch.Tensor) -> str | None:
+        """Update the trusted iterate with this batch's measured cost; the reason to stop, if any."""
+        if self.trusted is None or cost < self.trusted[0]:
+            if math.isfinite(cost):
+                self.trusted = (cost, K, Sigma)
+            return None if math.isfinite(cost) else f"iteration {self.iteration + 1}: the measured cost is {cost}"
+        lowest = self.trusted[0]
+        if not cost - lowest <= self.divergence_factor * abs(lowest):
+            return (f"iteration {self.iteration + 1}: the measured cost {cost:.6g} exceeds the lowest so far "
+                    f"({lowest:.6g}) by more than divergence_factor={self.divergence_factor:g} times its magnitude")
+        return None
+
     # ------------------------------------------------------------------ one iteration
     def step(self) -> dict | None:
         """One SB-RPG iteration; returns its diagnostics, or None when the budget allows no more."""
-        if not self._fits(self.collector.frames_per_batch):
+        if self.stopped is not None or not self._fits(self.collector.frames_per_batch):
             return None
         K_old, L_old = self.policy.K.detach().clone(), self.policy.scale_tril.detach().clone()
         self.optimizer.zero_grad()
         try:
-            out = self.loss(self.collector.rollout())
-        except DivergedRolloutError:
+            out = self.loss(self._next_batch())
+        except DivergedRolloutError as err:
+            self.diverged_batches += 1
+            if self.diverged_batches > self.max_retries:
+                return self._stop(f"iteration {self.iteration + 1}: {self.diverged_batches} consecutive batches "
+                                  f"diverged ({err})")
             if self.previous is not None:
                 self.policy.set_parameters(K=self.previous[0], Sigma=self.previous[1])
             self.previous = None
             self.scale /= 2
             self.rejected += 1
             return self._finish(dict(accepted=0.0), 0.0, 0.0)
+        self.diverged_batches = 0
+        reason = self._diverged(float(out["cost_estimate"]), K_old, L_old @ L_old.mT)
+        if reason is not None:
+            return self._stop(reason)
         out["loss_objective"].backward()
         eta_K, eta_Sigma = self._step_sizes(out, L_old)
         self.optimizer.lr_K, self.optimizer.lr_Sigma = eta_K, eta_Sigma
@@ -222,6 +288,12 @@ class SBRPGTrainer:
                                                     "variance_ratio_K", "variance_ratio_Sigma")}
         metrics["accepted"] = float(applied > 0)
         return self._finish(metrics, eta_K * applied, eta_Sigma * applied)
+
+    def _stop(self, reason: str) -> dict:
+        """End the run (divergence): this batch's iteration takes no step; later :meth:`step` calls return None."""
+        self.stopped = reason
+        self.iteration += 1
+        return dict(accepted=0.0, lr_K=0.0, lr_Sigma=0.0, scale=self.scale, rejected_steps=float(self.rejected))
 
     def _finish(self, metrics: dict, eta_K: float, eta_Sigma: float) -> dict:
         self.iteration += 1
@@ -307,16 +379,21 @@ class SBRPGTrainer:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> OrderedDict:
-        """Everything a resumed run needs: policy, optimizer, collector and the trainer's own state."""
+        """Everything a resumed run needs: the settings, policy, optimizer, collector (every generator)
+        and the trainer's own state (step scale, curvature average, averages, trusted iterate).  A copy:
+        nothing in it aliases the live parameters."""
         trainer = dict(iteration=self.iteration, probe_steps=self.probe_steps, scale=self.scale,
                        rejected=self.rejected, curvature=self.curvature, previous=self.previous,
-                       K_avg=self.K_avg.clone(),
-                       Sigma_avg=self.Sigma_avg.clone(),
+                       K_avg=self.K_avg, Sigma_avg=self.Sigma_avg, diverged_batches=self.diverged_batches,
+                       trusted=self.trusted, stopped=self.stopped,
                        probe_rng=None if self.probe_env is None else self.probe_env.rng.get_state())
-        return OrderedDict(policy=self.policy.state_dict(), optimizer=self.optimizer.state_dict(),
-                           collector=self.collector.state_dict(), trainer=trainer)
+        return copy.deepcopy(OrderedDict(settings=self.settings, policy=self.policy.state_dict(),
+                                         optimizer=self.optimizer.state_dict(),
+                                         collector=self.collector.state_dict(), trainer=trainer))
 
     def load_state_dict(self, state: dict) -> None:
+        """Continue from :meth:`state_dict` (ValueError naming the first setting that differs)."""
+        compare_settings(state["settings"], self.settings, what="SBRPGTrainer state")
         self.policy.load_state_dict(state["policy"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.collector.load_state_dict(state["collector"])
@@ -326,6 +403,10 @@ class SBRPGTrainer:
         self.curvature = None if t["curvature"] is None else t["curvature"].clone()
         self.previous = None if t["previous"] is None else tuple(x.clone() for x in t["previous"])
         self.K_avg, self.Sigma_avg = t["K_avg"].clone(), t["Sigma_avg"].clone()
+        self.diverged_batches, self.stopped = int(t["diverged_batches"]), t["stopped"]
+        self.trusted = None if t["trusted"] is None else (float(t["trusted"][0]), t["trusted"][1].clone(),
+                                                          t["trusted"][2].clone())
+        self._batches = iter(self.collector)
         if self.probe_env is not None:
             self.probe_env.rng.set_state(t["probe_rng"])
 
@@ -335,7 +416,16 @@ DEFAULTS = {name: p.default for name, p in inspect.signature(SBRPGTrainer.__init
             if p.default is not inspect.Parameter.empty and name not in ("K0", "Sigma0", "seed")}
 
 
-def train_sbrpg(system: LQSystem, *, budget: int = 1_000_000, rollouts: int = 100, horizon: int | None = None,
+#: The budget of :func:`train_sbrpg` when none is given.
+DEFAULT_BUDGET = 1_000_000
+
+
+def check_sbrpg(system: LQSystem, *, budget: int = DEFAULT_BUDGET, **settings) -> None:
+    """Every check of :func:`train_sbrpg`'s arguments (builds the trainer, runs nothing); ValueError/TypeError."""
+    SBRPGTrainer(system, budget=budget, **settings)
+
+
+def train_sbrpg(system: LQSystem, *, budget: int = DEFAULT_BUDGET, rollouts: int = 100, horizon: int | None = None,
                 radius=None, estimator: str = "two_point", pullback: str = "cholesky", K0=None, Sigma0=None,
                 seed: int = 0, progress: bool = False, logger=None, optimum: exact.RiccatiSolution | None = None,
                 recorder=None, **settings) -> TrainResult:
@@ -392,9 +482,10 @@ def train_sbrpg(system: LQSystem, *, budget: int = 1_000_000, rollouts: int = 10
             if recorder is not None:
                 recorder.record(row)
                 recorder.tick(trainer.state_dict)
-    K, Sigma = trainer.averaged_parameters()
+    K, Sigma = trainer.returned_parameters()
     return TrainResult(K=K, Sigma=Sigma, history=history, env_steps=trainer.env_steps,
-                       wall_s=time.perf_counter() - start, optimum=optimum)
+                       wall_s=time.perf_counter() - start, optimum=optimum, stopped=trainer.stopped,
+                       admissible=judge_admissible(system, K, Sigma))
 
 
 def _row(trainer: SBRPGTrainer, optimum: exact.RiccatiSolution, metrics: dict | None = None, *,
@@ -402,7 +493,7 @@ def _row(trainer: SBRPGTrainer, optimum: exact.RiccatiSolution, metrics: dict | 
     """The history row of the averaged policy, plus the current iterate's relative error, the rejected
     steps so far and the wall time since ``start``."""
     metrics = metrics or {}
-    K, Sigma = trainer.averaged_parameters()
+    K, Sigma = trainer.returned_parameters()
     row = progress_row(trainer.system, optimum, K, Sigma, iteration=trainer.iteration, env_steps=trainer.env_steps,
                        lr_K=metrics.get("lr_K", float("nan")), lr_Sigma=metrics.get("lr_Sigma", float("nan")))
     with torch.no_grad():

@@ -1,0 +1,86 @@
+"""SB-RPG is model-free: its iterations never call torch_lq.exact, and it detects divergence from rollouts."""
+from __future__ import annotations
+
+import inspect
+import sys
+
+import pytest
+import torch
+
+from torch_lq.trainers.common import judge_admissible
+from torch_lq.trainers.sbrpg import PAPER_SETTINGS, SBRPGTrainer, train_sbrpg
+
+
+def _stub_exact(monkeypatch) -> int:
+    """Make every function of torch_lq.exact raise, wherever it is reachable: the modules of the
+    exact package and any torch_lq module that imported one of its functions by name."""
+    def stub(name):
+        def raiser(*args, **kwargs):
+            raise AssertionError(f"the model-free path called torch_lq.exact.{name}")
+        return raiser
+
+    count = 0
+    for module_name, module in list(sys.modules.items()):
+        if not module_name.startswith("torch_lq") or module is None:
+            continue
+        for name, value in list(vars(module).items()):
+            if inspect.isfunction(value) and value.__module__.startswith("torch_lq.exact"):
+                monkeypatch.setattr(module, name, stub(name))
+                count += 1
+    return count
+
+
+def test_sbrpg_iterations_never_call_exact(paper_system, monkeypatch):
+    """The permanent guard: the trainer is built first (its one exact call is the K0 admissibility
+    check of the caller's input), then every exact function raises while iterations run."""
+    trainer = SBRPGTrainer(paper_system, budget=40_000, rollouts=20, seed=0)
+    assert _stub_exact(monkeypatch) > 20
+    rows = [trainer.step() for _ in range(5)]
+    assert all(row is not None for row in rows) and trainer.iteration == 5
+    assert sum(row["accepted"] for row in rows) >= 3
+    monkeypatch.undo()
+    assert judge_admissible(paper_system, *trainer.returned_parameters())
+
+
+def test_divergence_detected_from_rollouts_alone(paper_system, monkeypatch):
+    """The paper's settings with η = 50 (K ≈ 2e17 before): stopped from rollouts, with exact stubbed."""
+    settings = dict(PAPER_SETTINGS, lr_K=50.0, lr_Sigma=50.0)
+    trainer = SBRPGTrainer(paper_system, budget=200_000, seed=0, **settings)
+    _stub_exact(monkeypatch)
+    while trainer.step() is not None:
+        pass
+    assert trainer.stopped is not None and "measured cost" in trainer.stopped
+    assert trainer.env_steps < 200_000
+    K, Sigma = trainer.returned_parameters()
+    assert torch.equal(K, trainer.trusted[1]) and float(K.abs().max()) < 10
+    monkeypatch.undo()
+    assert judge_admissible(paper_system, K, Sigma)
+
+
+def test_paper_settings_lr_50_budget_200000_is_not_silent(paper_system):
+    result = train_sbrpg(paper_system, budget=200_000, seed=0, **dict(PAPER_SETTINGS, lr_K=50.0, lr_Sigma=50.0))
+    assert result.stopped is not None and result.admissible
+    assert result.cost == pytest.approx(result.history[0]["cost"])       # the trusted iterate: the start
+    assert result.history[-1]["lr_K"] == 0.0 and result.iterations == len(result.history) - 1
+
+
+def test_budget_240_rollouts_1_horizon_1_reports_inadmissible(paper_system):
+    """l = 1 cannot see the dynamics: the run cannot know, the exact judgement after it does."""
+    result = train_sbrpg(paper_system, budget=240, rollouts=1, horizon=1)
+    assert result.admissible is False and result.cost == float("inf")
+    assert not judge_admissible(paper_system, result.K, result.Sigma)
+
+
+def test_budget_below_one_batch_is_refused(paper_system):
+    with pytest.raises(ValueError, match="smallest budget that works is 4800"):
+        train_sbrpg(paper_system, budget=4799)
+
+
+def test_a_normal_run_is_not_stopped(paper_system):
+    result = train_sbrpg(paper_system, budget=100_000, seed=1)
+    assert result.stopped is None and result.admissible and result.relative_error < 0.05
+
+
+def test_K0_of_wrong_shape_blames_K0(paper_system):
+    with pytest.raises(ValueError, match=r"K0 must have shape \[3, 1\]"):
+        train_sbrpg(paper_system, K0=torch.zeros(1, 3))
