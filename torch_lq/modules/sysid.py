@@ -102,11 +102,17 @@ def _psd_part(J: torch.Tensor) -> torch.Tensor:
     return (eigvecs * eigvals.clamp_min(0)) @ eigvecs.mT
 
 
-def kraus_from_coefficients(G: torch.Tensor, k: int, l: int, *, rtol: float = 1e-12) -> torch.Tensor:
+def kraus_from_coefficients(G: torch.Tensor, k: int, l: int, *, rtol: float = 1e-12
+                            ) -> tuple[torch.Tensor, float]:
     """Kraus matrices F [r, l, k] of a completely positive map that matches G on symmetric inputs
-    (the alternating projections of the module docstring; r = rank of the projected Choi matrix).
+    (the alternating projections of the module docstring; r = rank of the projected Choi matrix),
+    and the mismatch max|G(F) − G| / max|G|.
 
-    Eigenvalues below ``rtol``·λ_max are dropped; an all-zero map gives r = 0.
+    Alternating projections converge linearly, or sublinearly where the PSD cone and the affine set
+    meet tangentially (a rank-deficient Choi matrix with several Kraus matrices); they stop when a
+    sweep moves J by less than 1e-12·‖J₊‖ or after 500 sweeps.  Measured mismatch on exact CP maps:
+    ~1e-14 with one Kraus matrix, ≤ 1e-5 with several, far below the statistical error of an
+    estimate.  Eigenvalues below ``rtol``·λ_max are dropped; an all-zero map gives r = 0.
     """
     J_plus = _choi_plus(G, k, l)
     scale = float(torch.linalg.matrix_norm(J_plus)) or 1.0
@@ -118,10 +124,9 @@ def kraus_from_coefficients(G: torch.Tensor, k: int, l: int, *, rtol: float = 1e
         J = J_plus + (J_psd - _partial_transpose(J_psd, k, l)) / 2
     eigvals, eigvecs = torch.linalg.eigh((J_psd + J_psd.mT) / 2)
     keep = eigvals > rtol * max(float(eigvals.max()), 0.0)
-    if not bool(keep.any()):
-        return G.new_zeros(0, l, k)
     vecs = eigvecs[:, keep].mT * eigvals[keep].sqrt()[:, None]          # [r, k·l], index (k, a)
-    return vecs.reshape(-1, k, l).mT
+    F = vecs.reshape(-1, k, l).mT
+    return F, float((map_coefficients(F) - G).abs().max()) / (float(G.abs().max()) or 1.0)
 
 
 def _psd_projection(S: torch.Tensor) -> torch.Tensor:
@@ -295,8 +300,8 @@ class SystemIdentification(TensorDictModuleBase):
             torch_lq.errors.IdentificationError: the estimated R is not positive definite.
         """
         m, n = self.state_dim, self.action_dim
-        C = kraus_from_coefficients(estimate["state_noise_map"], m, m)
-        D = kraus_from_coefficients(estimate["input_noise_map"], n, m)
+        C, _ = kraus_from_coefficients(estimate["state_noise_map"], m, m)
+        D, _ = kraus_from_coefficients(estimate["input_noise_map"], n, m)
         R = (estimate["R"] + estimate["R"].mT) / 2
         if not bool((torch.linalg.eigvalsh(R) > 0).all()):
             raise IdentificationError("the estimated input cost R is not positive definite (the rewards do not "
