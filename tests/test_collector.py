@@ -6,9 +6,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import MultiSyncCollector
+from torchrl.collectors.utils import _TrajectoryPool
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torch_lq.collectors import PerturbedRolloutCollector, rollout_statistics, sphere_perturbations
+from torch_lq.collectors.perturbed import _TORCHRL_OPTIONS
 from torch_lq.envs import LQEnv
 from torch_lq.objectives.sbrpg import SBRPGLoss
 from torch_lq.modules import GaussianLinearPolicy
@@ -145,6 +147,84 @@ class TestCollectorLayout:
             PerturbedRolloutCollector(env, policy, frames_per_batch=192, replay_buffer=object(), **kw)
         with pytest.raises(ValueError, match="radius"):
             PerturbedRolloutCollector(env, policy, frames_per_batch=192, radius=-1.0, **kw)
+
+
+class TestTorchRLOptions:
+    """Every option TorchRL's collectors pass is honoured or refused with a message naming it."""
+
+    def _make(self, system, **options):
+        env = PerturbedRolloutCollector.make_env(system, rollouts=2, seed=0)
+        return PerturbedRolloutCollector(env, GaussianLinearPolicy(3, 1), frames_per_batch=8 * 5,
+                                         max_frames_per_traj=5, gamma=0.5, tau=0.1, seed=0, **options)
+
+    @pytest.mark.parametrize("name, value, match", [
+        ("exploration_type", ExplorationType.DETERMINISTIC, "needs exploration_type=ExplorationType.RANDOM"),
+        ("init_random_frames", 10, "never takes random actions; init_random_frames must be ≤ 0, got 10"),
+        ("device", "meta", r"runs on its environment's device cpu, got device='meta'"),
+        ("env_device", "meta", "env_device='meta'"),
+        ("policy_device", "meta", "policy_device='meta'"),
+        ("split_trajs", True, "does not support split_trajs=True: batches are already whole rollouts"),
+        ("set_truncated", True, "does not support set_truncated=True"),
+        ("compile_policy", True, "does not support compile_policy=True"),
+        ("cudagraph_policy", True, "does not support cudagraph_policy=True"),
+        ("track_policy_version", True, "does not support track_policy_version=True"),
+        ("compact_obs", True, "does not support compact_obs=True"),
+        ("interruptor", object(), "does not support interruptor=.*cannot stop early"),
+        ("trajs_per_batch", 4, "does not support trajs_per_batch=4"),
+        ("trajs_per_write", 2, "does not support trajs_per_write=2"),
+        ("use_buffers", True, "does not support use_buffers=True"),
+    ])
+    def test_refused_values_name_the_option(self, paper_system, name, value, match):
+        with pytest.raises(ValueError, match=match):
+            self._make(paper_system, **{name: value})
+
+    def test_no_effect_options_and_defaults_give_the_same_batches(self, paper_system):
+        """What MultiSyncCollector's workers and RayCollector pass, at their values, changes nothing."""
+        passed = dict(trust_policy=None, no_cuda_sync=False, return_same_td=True, extend_buffer=True,
+                      auto_register_policy_transforms=None, reset_at_each_iter=False, reset_when_done=True,
+                      exploration_type=ExplorationType.RANDOM, init_random_frames=-1, device=None,
+                      env_device="cpu", policy_device=None, storing_device="cpu", split_trajs=False,
+                      set_truncated=False, compile_policy=False, cudagraph_policy=False,
+                      track_policy_version=False, compact_obs=False, interruptor=None, replay_buffer=None,
+                      trajs_per_batch=None, trajs_per_write=None, use_buffers=None)
+        assert set(passed) == set(_TORCHRL_OPTIONS) - {"traj_pool"}
+        a, b = self._make(paper_system, **passed), self._make(paper_system)
+        assert a.storing_device == torch.device("cpu")
+        for _ in range(2):
+            assert (a.rollout() == b.rollout()).all()
+
+    def test_traj_pool_gives_ids_unique_across_collectors(self, paper_system):
+        pool = _TrajectoryPool()
+        a, b = self._make(paper_system, traj_pool=pool), self._make(paper_system, traj_pool=pool)
+        ids = torch.cat([c.rollout()["collector", "traj_ids"][:, 0] for c in (a, b, a)])
+        assert torch.equal(ids, torch.arange(3 * 8))
+
+    def test_create_env_fn_as_a_one_element_list(self, paper_system):
+        """RayCollector passes [env_factory]; a longer list is refused."""
+        make_env = functools.partial(PerturbedRolloutCollector.make_env, paper_system, rollouts=2, seed=0)
+        kw = dict(frames_per_batch=8 * 5, max_frames_per_traj=5, gamma=0.5, tau=0.1, seed=0)
+        from_list = PerturbedRolloutCollector([make_env], GaussianLinearPolicy(3, 1), **kw)
+        assert (from_list.rollout() == PerturbedRolloutCollector(make_env, GaussianLinearPolicy(3, 1), **kw).rollout()).all()
+        with pytest.raises(ValueError, match="or a list of exactly one, got a list of 2"):
+            PerturbedRolloutCollector([make_env, make_env], GaussianLinearPolicy(3, 1), **kw)
+
+    def test_iteration_with_weight_updates_equals_explicit_rollouts(self, paper_system):
+        """for batch in collector + update_policy_weights_(policy): the same batches as calling rollout()."""
+        gains = [torch.full((3, 1), 0.05 + 0.01 * i, dtype=D) for i in range(3)]
+        trained = GaussianLinearPolicy(K=gains[0], Sigma=0.3 * torch.eye(3))
+        iterated = make_collector(paper_system, policy=GaussianLinearPolicy(3, 1), total_frames=3 * 384 + 100)
+        iterated.update_policy_weights_(trained)
+        batches = []
+        for i, batch in enumerate(iterated):
+            batches.append(batch)
+            trained.set_parameters(K=gains[(i + 1) % 3])
+            iterated.update_policy_weights_(trained)
+        assert len(batches) == 3 and iterated.frames == 3 * 384
+        manual = make_collector(paper_system, policy=trained)
+        for K, batch in zip(gains, batches):
+            trained.set_parameters(K=K)
+            assert (batch == manual.rollout()).all()
+            assert (batch["policy", "K"] == K).all()
 
 
 class TestSeedingAndCheckpoints:

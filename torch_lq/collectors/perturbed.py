@@ -32,6 +32,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType
 
 from torch_lq.envs import LQEnv
 from torch_lq.modules import GaussianLinearPolicy
@@ -48,16 +49,37 @@ ESTIMATORS = ("two_point", "one_point")
 #: like (d f / r)², so it needs a larger r, paid for in bias.
 DEFAULT_RADIUS = {"two_point": 0.02, "one_point": 0.1}
 
-# TorchRL collector options that MultiSyncCollector's workers pass to their inner collector and that
-# mean nothing for this collector (it resets every rollout, runs on the env's device, never samples
-# random actions and keeps no trajectory pool).  The ones that would change the output are checked.
-_WORKER_OPTIONS = frozenset({
-    "reset_at_each_iter", "storing_device", "env_device", "policy_device", "device", "exploration_type",
-    "reset_when_done", "return_same_td", "interruptor", "set_truncated", "use_buffers", "extend_buffer",
-    "traj_pool", "trust_policy", "compile_policy", "cudagraph_policy", "no_cuda_sync", "init_random_frames",
-    "auto_register_policy_transforms", "track_policy_version", "compact_obs", "split_trajs", "replay_buffer",
-    "trajs_per_batch", "trajs_per_write",
-})
+# The TorchRL collector options that Collector, MultiSyncCollector's workers and RayCollector pass to an
+# inner collector, and how this one treats each.  Accepted at any value, because none changes what it does:
+_NO_EFFECT = {
+    "trust_policy": "the policy is type-checked as a GaussianLinearPolicy",
+    "no_cuda_sync": "no CUDA stream is ever synchronised",
+    "return_same_td": "a permission to reuse the output tensordict; every batch is a fresh one",
+    "extend_buffer": "it applies only to a replay buffer, which is refused",
+    "auto_register_policy_transforms": "GaussianLinearPolicy needs no environment transform",
+    "reset_at_each_iter": "every batch is whole rollouts from a fresh x0: no trajectory crosses batches",
+    "reset_when_done": "LQEnv is never done; every rollout ends at max_frames_per_traj",
+}
+# Accepted only at their defaults (anything else raises a ValueError that names the option and the reason):
+_DEFAULT_ONLY = {
+    "split_trajs": ((None, False), "batches are already whole rollouts [B, l]"),
+    "set_truncated": ((None, False), "batches carry no done/truncated keys"),
+    "compile_policy": ((None, False), "the rollout loop runs on plain tensors, without calling the policy module"),
+    "cudagraph_policy": ((None, False), "the rollout loop runs on plain tensors, without calling the policy module"),
+    "track_policy_version": ((None, False), "batches carry the policy's K and L instead"),
+    "compact_obs": ((None, False), "batches store no observations unless store_rollouts=True"),
+    "interruptor": ((None,), "a batch is one vectorised rollout and cannot stop early"),
+    "replay_buffer": ((None,), "the collector does not write to a replay buffer"),
+    "trajs_per_batch": ((None,), "batches are whole rollouts; set frames_per_batch = B·l"),
+    "trajs_per_write": ((None,), "the collector does not write to a replay buffer"),
+    "use_buffers": ((None, False), "every batch is a fresh TensorDict"),
+}
+# Honoured: storing_device (batches are moved there), traj_pool (trajectory ids drawn from the shared pool),
+# exploration_type (RANDOM only: the estimator needs the stochastic policy), init_random_frames (≤ 0 only),
+# device/env_device/policy_device (the environment's device only: make the env there).
+_DEVICE_OPTIONS = ("device", "env_device", "policy_device")
+_TORCHRL_OPTIONS = frozenset({*_NO_EFFECT, *_DEFAULT_ONLY, *_DEVICE_OPTIONS, "storing_device", "traj_pool",
+                              "exploration_type", "init_random_frames"})
 
 
 #: The per-step statistics of :func:`rollout_statistics` that every batch carries.
@@ -186,10 +208,24 @@ class PerturbedRolloutCollector(BaseCollector):
         store_rollouts: also store the raw per-step observation, action, reward, log-prob.
         seed: if given, :meth:`set_seed` is called with it.
         policy_factory, create_env_kwargs, postproc, worker_idx, pre_collect_hook,
-        post_collect_hook: as in TorchRL's collectors (used under ``MultiSyncCollector``).
-        **worker_options: the other options TorchRL's multi-process collectors pass to their
-            inner collector; accepted and ignored, except that a replay buffer, trajectory
-            batching or trajectory splitting raises a ValueError (not supported).
+        post_collect_hook: as in TorchRL's collectors (used under ``MultiSyncCollector`` and
+            ``RayCollector``).
+        **torchrl_options: the other options of TorchRL's collectors, which its multi-process and
+            distributed collectors pass to their inner collector.  Each is honoured or refused:
+            ``storing_device`` moves every batch there; ``traj_pool`` supplies the trajectory ids
+            (unique across workers); ``exploration_type`` must be RANDOM (or None);
+            ``init_random_frames`` must be ≤ 0; ``device``/``env_device``/``policy_device`` must be
+            None or the environment's device; the options of ``_DEFAULT_ONLY`` (split_trajs,
+            set_truncated, compile_policy, cudagraph_policy, track_policy_version, compact_obs,
+            interruptor, replay_buffer, trajs_per_batch, trajs_per_write, use_buffers) must keep
+            their defaults; those of ``_NO_EFFECT`` (trust_policy, no_cuda_sync, return_same_td,
+            extend_buffer, auto_register_policy_transforms, reset_at_each_iter, reset_when_done)
+            change nothing here and take any value.  A refused value raises a ValueError naming
+            the option and why; an unknown keyword raises a TypeError.
+
+    ``create_env_fn`` may also be a one-element list of either (what ``RayCollector`` passes).
+    Drive it as any TorchRL collector: ``for batch in collector: ...;
+    collector.update_policy_weights_()``, stopping at ``total_frames``.
 
     Each batch is a TensorDict of batch size [blocks·M, l] with dim names ``[None, "time"]``:
 
@@ -227,13 +263,14 @@ class PerturbedRolloutCollector(BaseCollector):
                  seed: int | None = None, policy_factory: Callable[[], GaussianLinearPolicy] | None = None,
                  create_env_kwargs: dict | None = None, postproc: Callable | None = None,
                  worker_idx: int | None = None, pre_collect_hook: Callable | None = None,
-                 post_collect_hook: Callable | None = None, **worker_options) -> None:
-        self._check_worker_options(worker_options)
+                 post_collect_hook: Callable | None = None, **torchrl_options) -> None:
+        self.total_frames = -1               # before anything can fail: Ray reads it while reporting an error
         super().__init__(pre_collect_hook=pre_collect_hook, post_collect_hook=post_collect_hook)
         self.blocks = crn_blocks(estimator)
         self.estimator = estimator
         self.radius = _check_radius(DEFAULT_RADIUS[estimator] if radius is None else radius)
         self.env = self._make_env(create_env_fn, create_env_kwargs)
+        self.storing_device, self._traj_pool = self._torchrl_options(torchrl_options, self.env.device)
         self.policy = self._get_policy(policy, policy_factory)
         self.horizon = self._positive_int("max_frames_per_traj", max_frames_per_traj)
         self.rollouts = self._check_layout(frames_per_batch)
@@ -264,15 +301,28 @@ class PerturbedRolloutCollector(BaseCollector):
                      common_random_numbers=_SHARED_NOISE[estimator], **env_kwargs)
 
     @staticmethod
-    def _check_worker_options(options: dict) -> None:
-        unknown = sorted(set(options) - _WORKER_OPTIONS)
+    def _torchrl_options(options: dict, env_device: torch.device) -> tuple[torch.device | None, object]:
+        """Check TorchRL's collector options (see ``**torchrl_options``); (storing_device, traj_pool)."""
+        unknown = sorted(set(options) - _TORCHRL_OPTIONS)
         if unknown:
             raise TypeError(f"PerturbedRolloutCollector got unexpected keyword argument(s) {unknown}")
-        if options.get("replay_buffer") is not None:
-            raise ValueError("PerturbedRolloutCollector does not write to a replay buffer; pass replay_buffer=None")
-        for key in ("trajs_per_batch", "split_trajs"):
-            if options.get(key):
-                raise ValueError(f"PerturbedRolloutCollector yields whole rollouts; {key} is not supported")
+        for name, (allowed, why) in _DEFAULT_ONLY.items():
+            if name in options and not any(options[name] is value for value in allowed):
+                raise ValueError(f"PerturbedRolloutCollector does not support {name}={options[name]!r}: {why}")
+        exploration = options.get("exploration_type")
+        if exploration is not None and exploration != ExplorationType.RANDOM:
+            raise ValueError(f"PerturbedRolloutCollector needs exploration_type=ExplorationType.RANDOM (the "
+                             f"estimator rolls out the stochastic policy), got {exploration!r}")
+        if (options.get("init_random_frames") or 0) > 0:
+            raise ValueError(f"PerturbedRolloutCollector never takes random actions; init_random_frames must be "
+                             f"≤ 0, got {options['init_random_frames']!r}")
+        for name in _DEVICE_OPTIONS:
+            if options.get(name) is not None and torch.device(options[name]) != env_device:
+                raise ValueError(f"PerturbedRolloutCollector runs on its environment's device {env_device}, got "
+                                 f"{name}={options[name]!r}; create the environment there "
+                                 f"(make_env(..., device=...)) and leave {name}=None")
+        storing = options.get("storing_device")
+        return (None if storing is None else torch.device(storing)), options.get("traj_pool")
 
     @staticmethod
     def _positive_int(name: str, value) -> int:
@@ -282,6 +332,11 @@ class PerturbedRolloutCollector(BaseCollector):
 
     @staticmethod
     def _make_env(create_env_fn, create_env_kwargs) -> LQEnv:
+        if isinstance(create_env_fn, (list, tuple)):
+            if len(create_env_fn) != 1:
+                raise ValueError(f"create_env_fn must be one LQEnv (or factory), or a list of exactly one, got a list "
+                                 f"of {len(create_env_fn)}; the trajectories of a batch live in the LQEnv's batch")
+            create_env_fn = create_env_fn[0]
         env = create_env_fn if isinstance(create_env_fn, EnvBase) else create_env_fn(**(create_env_kwargs or {}))
         if not isinstance(env, LQEnv):
             raise TypeError(f"create_env_fn must be an LQEnv or return one, got {type(env).__name__}")
@@ -329,7 +384,8 @@ class PerturbedRolloutCollector(BaseCollector):
     @torch.no_grad()
     def rollout(self) -> TensorDictBase:
         """Collect one batch at the policy's current parameters (see the class docstring)."""
-        K = self.policy.K.detach().to(self.env.device)
+        # copies: the batch must keep the (K, L) it was drawn at after the policy is updated in place
+        K = self.policy.K.detach().to(self.env.device, copy=True)
         L = self.policy.scale_tril.detach().to(self.env.device)
         dK, dL = self.draw_perturbations()
         stats = rollout_statistics(self.env, K + dK, L + dL, horizon=self.horizon, gamma=self.gamma, tau=self.tau,
@@ -337,7 +393,8 @@ class PerturbedRolloutCollector(BaseCollector):
         B, l = dK.shape[0], self.horizon
         self._frames += B * l
         over_time = lambda v: v.unsqueeze(1).expand(B, l, *v.shape[1:])     # noqa: E731
-        traj_ids = torch.arange(self._iter * B, (self._iter + 1) * B, device=self.env.device)
+        traj_ids = (torch.arange(self._iter * B, (self._iter + 1) * B, device=self.env.device)
+                    if self._traj_pool is None else self._traj_pool.get_traj_and_increment(B, device=self.env.device))
         self._iter += 1
         entries = {key: stats[key] for key in _PER_STEP_KEYS}
         entries.update({("perturbation", "K"): over_time(dK), ("perturbation", "L"): over_time(dL),
@@ -352,6 +409,8 @@ class PerturbedRolloutCollector(BaseCollector):
         for key, value in entries.items():
             batch.set(key, value)
         batch.refine_names(None, "time")
+        if self.storing_device is not None:
+            batch = batch.to(self.storing_device)
         return self.postproc(batch) if self.postproc is not None else batch
 
     def iterator(self) -> Iterator[TensorDictBase]:
