@@ -176,7 +176,7 @@ class TestValidation:
             LQSystem(**_valid(gamma=gamma))
 
     def test_tau_negative(self):
-        with pytest.raises(ValueError, match="tau must be ≥ 0"):
+        with pytest.raises(ValueError, match="tau must be a finite number ≥ 0"):
             LQSystem(**_valid(tau=-1e-3))
 
     @pytest.mark.parametrize("name", ["A", "B", "C", "D", "Q", "R", "W", "X0"])
