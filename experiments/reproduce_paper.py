@@ -29,10 +29,10 @@ from typing import Callable
 import numpy as np
 import torch
 import tqdm
+import tyro
 
 import torch_lq
 from torch_lq import exact
-from torch_lq.dataclass_cli import parse_dataclass_args
 from torch_lq.system import LQSystem
 from torch_lq.trainers.common import HISTORY_COLUMNS, TrainResult
 
@@ -65,8 +65,9 @@ class Args:
 
 
 def parse_args(argv=None) -> Args:
-    """CleanRL-style: one flag per field of :class:`Args`, its docstring as the help."""
-    return parse_dataclass_args(Args, argv, description=__doc__.splitlines()[0])
+    """CleanRL-style, with tyro: one flag per field of :class:`Args` (``--field-name``; a bool is
+    ``--flag``/``--no-flag``), its docstring as the ``--help`` text, with type and default."""
+    return tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
 
 
 # ------------------------------------------------------------------------------------------ the methods

@@ -63,6 +63,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import tqdm
+import tyro
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -76,7 +77,6 @@ from torch_lq import exact
 from torch_lq.envs import LQEnv
 from torch_lq.evaluation import EVALUATION_COLUMNS, ExactEvaluator
 from torch_lq.modules import GaussianLinearPolicy
-from torch_lq.dataclass_cli import parse_dataclass_args
 from torch_lq.system import LQSystem
 from torch_lq.trainers.sbrpg import train_sbrpg
 
@@ -108,7 +108,7 @@ class Args:
     ppo_epochs: int = 4
     """PPO epochs per batch"""
     ppo_mini_batch: int = 2048
-    """PPO mini-batch size (default: the whole batch of num_envs × traj_len)"""
+    """PPO mini-batch size (the default is the whole batch, num_envs × traj_len)"""
     clip_epsilon: float = 0.2
     """PPO clipping ε"""
     reinforce_lr: float = 0.05
@@ -134,8 +134,9 @@ class Args:
 
 
 def parse_args(argv=None) -> Args:
-    """CleanRL-style: one flag per field of :class:`Args`, its docstring as the help."""
-    return parse_dataclass_args(Args, argv, description=__doc__.splitlines()[0])
+    """CleanRL-style, with tyro: one flag per field of :class:`Args` (``--field-name``; a bool is
+    ``--flag``/``--no-flag``), its docstring as the ``--help`` text, with type and default."""
+    return tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
 
 
 # ------------------------------------------------------------------------------------------ the agents

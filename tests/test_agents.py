@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import importlib.util
 import math
+import re
 import subprocess
 import sys
 from collections import defaultdict
@@ -133,3 +134,21 @@ def test_quick_run_writes_the_figure_and_csv(tmp_path):
                 last = rows[-1]
                 assert abs(float(last["mc_cost"]) - float(last["truncated_cost"])) < 5 * float(last["mc_cost_se"])
     assert any((tmp_path / "logs").rglob("eval/gap.csv"))            # the CSVLogger got the hook's metrics
+
+
+def test_command_line_flags_and_help(agents, capsys):
+    """tyro parses every field as --field-name (a bool also as --no-flag); --help shows the field docstrings."""
+    assert agents.parse_args([]) == agents.Args()
+    args = agents.parse_args(["--quick", "--out", "o", "--log-dir", "l", "--seeds", "3", "--sigma0", "0.25",
+                              "--skip-sbrpg", "--ppo-mini-batch", "512"])
+    assert args == agents.Args(quick=True, out="o", log_dir="l", seeds=3, sigma0=0.25, skip_sbrpg=True,
+                               ppo_mini_batch=512)
+    assert agents.parse_args(["--quick", "--no-quick"]).quick is False
+    with pytest.raises(SystemExit):
+        agents.parse_args(["--seeds", "three"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        agents.parse_args(["--help"])
+    assert exit_info.value.code == 0
+    help_text = " ".join(re.sub("[│╭╮╰╯─]", " ", capsys.readouterr().out).split())   # without tyro's box
+    assert "--total-frames INT" in help_text and "environment steps per PPO / REINFORCE run" in help_text
