@@ -126,11 +126,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> dict:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> dict:
+    from torch_lq._validation import ValidationError
     from torch_lq.evaluation.returns import monte_carlo_cost
 
     system = load_system(args.system)
     K, Sigma = load_policy(args.policy, system)
-    mean, stderr = monte_carlo_cost(system, K, Sigma, rollouts=args.rollouts, steps=args.steps, seed=args.seed)
+    try:
+        mean, stderr = monte_carlo_cost(system, K, Sigma, rollouts=args.rollouts, steps=args.steps, seed=args.seed)
+    except ValidationError as err:              # a size beyond MAX_STEPS / MAX_ENV_STEPS: refused up front
+        raise UsageError(f"python -m torch_lq simulate: {err}") from None
     return dict(mean_cost=mean, stderr=stderr, rollouts=args.rollouts, steps=args.steps)
 
 
