@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import pathlib
 
 import numpy as np
 import pytest
@@ -274,3 +275,114 @@ class TestFiles:
         assert torch.equal(s.D, LQSystem.paper().D)
         with pytest.raises(ValueError, match="unknown key 'K' in the dict"):
             LQSystem.from_dict(dict(K=1))
+
+
+class TestFileDefects:
+    """Issue 10 §6: each defect of reading a system file, refused with one line naming the file."""
+
+    def test_json_duplicate_key_refused(self, tmp_path):
+        path = tmp_path / "dup.json"
+        path.write_text('{"A": [[0.5]], "B": [[1.0]], "Q": [[1.0]], "R": [[1.0]], "gamma": 0.5, "A": [[0.9]]}')
+        with pytest.raises(ValueError, match=r"system file '.*dup\.json' has the key 'A' twice"):
+            LQSystem.load(path)
+
+    def test_toml_duplicate_key_refused(self, tmp_path):
+        path = tmp_path / "dup.toml"
+        path.write_text("A = [[0.5]]\nB = [[1.0]]\nQ = [[1.0]]\nR = [[1.0]]\ngamma = 0.5\nA = [[0.9]]\n")
+        with pytest.raises(ValueError, match=r"system file '.*dup\.toml' is not valid TOML"):
+            LQSystem.load(path)
+
+    @pytest.mark.parametrize("suffix", [".json", ".toml"])
+    def test_nested_5000_levels_is_a_one_line_error(self, tmp_path, suffix):
+        path = tmp_path / f"deep{suffix}"
+        nested = "[" * 5000 + "]" * 5000
+        path.write_text(f'{{"A": {nested}}}' if suffix == ".json" else f"A = {nested}\n")
+        with pytest.raises(ValueError, match=r"system file '.*deep\..*' nests deeper than 64 levels") as info:
+            LQSystem.load(path)
+        assert "\n" not in str(info.value)
+
+    @pytest.mark.parametrize("suffix", [".json", ".toml"])
+    def test_binary_file_refused_naming_the_file(self, tmp_path, suffix):
+        path = tmp_path / f"system{suffix}"
+        torch.save({"A": torch.eye(2)}, path)                    # a zip/pickle file under a text suffix
+        with pytest.raises(ValueError, match=rf"system file '.*system\{suffix}' is not a UTF-8 text file"):
+            LQSystem.load(path)
+
+
+class TestRandomArguments:
+    """Issue 10 §6: LQSystem.random(0, 2) and friends raise errors naming the parameter (not IndexError)."""
+
+    @pytest.mark.parametrize("args,kwargs,error,match", [
+        ((0, 2), {}, ValueError, "state_dim must be a positive integer, got 0"),
+        ((2, 0), {}, ValueError, "action_dim must be a positive integer, got 0"),
+        ((2.0, 1), {}, TypeError, "state_dim must be a positive integer, got float"),
+        ((True, 1), {}, TypeError, "state_dim must be a positive integer, got bool"),
+        ((2, 1), dict(state_noise=-1), ValueError, "state_noise must be a non-negative integer, got -1"),
+        ((2, 1), dict(input_noise=0.5), TypeError, "input_noise must be a non-negative integer"),
+        ((2, 1), dict(gamma=1.0), ValueError, r"gamma must lie in the open interval \(0, 1\)"),
+        ((2, 1), dict(target_radius=1.0), ValueError, r"target_radius must be a finite number in \(0, 1\)"),
+        ((2, 1), dict(target_radius=0.0), ValueError, r"target_radius must be a finite number in \(0, 1\)"),
+        ((2, 1), dict(noise_scale=-0.1), ValueError, "noise_scale must be a finite number ≥ 0"),
+        ((2, 1), dict(additive=1), TypeError, "additive must be a bool"),
+        ((2, 1), dict(dtype=torch.float16), TypeError, "dtype must be torch.float32 or torch.float64"),
+    ])
+    def test_refused_naming_the_parameter(self, args, kwargs, error, match):
+        with pytest.raises(error, match=match):
+            LQSystem.random(*args, generator=torch.Generator().manual_seed(0), **kwargs)
+
+    @pytest.mark.parametrize("generator", [None, 0, np.random.default_rng(0)])
+    def test_generator_must_be_a_torch_generator(self, generator):
+        with pytest.raises(TypeError, match=r"generator must be a torch.Generator \(e.g. torch.Generator\(\)"):
+            LQSystem.random(2, 1, generator=generator)
+
+    def test_no_noise_channels(self):
+        s = LQSystem.random(2, 1, generator=torch.Generator().manual_seed(0), state_noise=0, input_noise=0,
+                            additive=False)
+        assert s.C.shape == (0, 2, 2) and s.D.shape == (0, 2, 1) and s.W is None
+
+
+class TestWriting:
+    """Issue 11 §5: TOML by tomli-w; every save atomic (temp file + os.replace)."""
+
+    def test_toml_is_written_by_tomli_w(self, tmp_path, noisy_system):
+        import tomli_w
+        import tomllib
+
+        path = tmp_path / "s.toml"
+        noisy_system.save(path)
+        assert path.read_text() == tomli_w.dumps(noisy_system.to_dict())
+        assert tomllib.loads(path.read_text()) == noisy_system.to_dict()
+
+    @pytest.mark.parametrize("suffix", [".json", ".toml"])
+    def test_save_replaces_atomically(self, tmp_path, monkeypatch, suffix):
+        """The text goes to a temporary file in the same directory that os.replace renames over the target."""
+        import os
+
+        path = tmp_path / f"s{suffix}"
+        calls = []
+        real_replace = os.replace
+
+        def spy(src, dst):
+            calls.append((src, dst, pathlib.Path(src).read_text()))
+            real_replace(src, dst)
+
+        monkeypatch.setattr(os, "replace", spy)
+        LQSystem.paper().save(path)
+        (src, dst, text), = calls
+        assert pathlib.Path(src).parent == tmp_path and pathlib.Path(dst) == path and text == path.read_text()
+        assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+    def test_failed_save_keeps_the_old_file_and_leaves_no_temporary(self, tmp_path, monkeypatch):
+        import os
+
+        path = tmp_path / "s.json"
+        LQSystem.paper().save(path)
+        before = path.read_text()
+
+        def fail(src, dst):
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(os, "replace", fail)
+        with pytest.raises(OSError, match="No space left"):
+            LQSystem.random(2, 1, generator=torch.Generator().manual_seed(0)).save(path)
+        assert path.read_text() == before and [p.name for p in tmp_path.iterdir()] == ["s.json"]
