@@ -123,6 +123,14 @@ def soft_improvement(H: torch.Tensor, state_dim: int, tau: float) -> tuple[torch
     return K, (Sigma + Sigma.mT) / 2
 
 
+def _check_excitation(gram: torch.Tensor) -> None:
+    """IdentificationError unless Σφφᵀ is numerically positive definite (λ_min > d·ε·λ_max)."""
+    eig = torch.linalg.eigvalsh(gram)
+    if not float(eig[0]) > gram.shape[0] * torch.finfo(gram.dtype).eps * float(eig[-1]):
+        raise IdentificationError("the LSTD-Q design is singular: the transitions do not excite every quadratic "
+                                  "feature (more transitions or more action noise are needed)")
+
+
 class LSTDQ(TensorDictModuleBase):
     """The LSTD-Q critic of a Gaussian linear policy: transitions -> (H, c) with standard errors
     (module docstring; docs/baselines.md §5).
@@ -186,12 +194,12 @@ class LSTDQ(TensorDictModuleBase):
 
     def solve(self, stats: LSTDQStatistics, K: torch.Tensor, Sigma: torch.Tensor) -> torch.Tensor:
         """θ [s_z + 1] of the LSTD-Q equation for the policy (K, Σ)."""
+        _check_excitation(stats.phi_phi)
         A, b, _ = self._system(stats, K, Sigma)
         LU, pivots, info = torch.linalg.lu_factor_ex(A)
         theta = torch.linalg.lu_solve(LU, pivots, b[:, None])[:, 0]
         if int(info) != 0 or not bool(torch.isfinite(theta).all()):
-            raise IdentificationError("the LSTD-Q matrix is singular: the transitions do not excite every quadratic "
-                                      "feature (more transitions or more action noise are needed)")
+            raise IdentificationError("the LSTD-Q matrix is singular for this policy (more transitions are needed)")
         return theta
 
     def quadratic(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
