@@ -10,7 +10,6 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 
 from torch_lq.envs import LQEnv
 from torch_lq.modules import GaussianLinearPolicy
-from torch_lq.system import LQSystem
 
 F64 = torch.float64
 STEPS = 6
@@ -118,13 +117,14 @@ class TestRandStep:
         assert torch.equal(nxt["observation"], x1) and torch.equal(nxt["reward"], reward)
 
     def test_rand_step_from_a_reset(self, paper_system):
-        env = LQEnv(paper_system, batch_size=(3,), seed=4)
-        td = env.reset()
-        out = env.rand_step(td.clone())
-        x1, _ = LQEnv(paper_system, batch_size=(3,)).step_tensors(td["observation"], out["action"],
-                                                                  out["next", "observation"].new_zeros(3, 4))
-        assert out["next", "observation"].shape == x1.shape
-        assert torch.equal(env.state_of(out), td["observation"])
+        """rand_step(td) is a step with a random action: the same as step() with that action."""
+        envs = [LQEnv(paper_system, batch_size=(3,), seed=4) for _ in range(2)]
+        random_step = envs[0].rand_step(envs[0].reset())
+        td = envs[1].reset()
+        td.set("action", random_step["action"])
+        step = envs[1].step(td)
+        assert (random_step == step).all()
+        assert torch.equal(envs[0].state_of(random_step), random_step["observation"])
 
 
 class TestBatchedEnvs:
