@@ -1,4 +1,4 @@
-"""monte_carlo_cost and the ``simulate`` command: the streaming estimator, its chunks and its size limits (issue 10 §4)."""
+"""monte_carlo_cost and ``simulate``: the streaming estimator, its chunks and its size limits (issue 10 §4)."""
 from __future__ import annotations
 
 import json

@@ -174,7 +174,8 @@ class TestRealTensor:
         (torch.zeros(2, 2), (2, None), ("m", "n"), False, None),
         (torch.zeros(3, 2), (2, None), ("m", "n"), False, r"K must have shape \(m, n\) = \(2, n\), got \(3, 2\)"),
         (torch.zeros(4, 5, 3, 1), (3, 1), ("n", "m"), True, None),
-        (torch.zeros(3), (3, 1), ("n", "m"), True, r"K must have shape \[\.\.\., n, m\] = \[\.\.\., 3, 1\], got \(3,\)"),
+        (torch.zeros(3), (3, 1), ("n", "m"), True,
+         r"K must have shape \[\.\.\., n, m\] = \[\.\.\., 3, 1\], got \(3,\)"),
         (torch.zeros(2), (3,), None, False, r"K must have shape \(3,\), got \(2,\)"),
     ])
     def test_shapes(self, value, shape, dims, batch, match):
@@ -217,7 +218,8 @@ class TestSymmetricAndDefinite:
         with pytest.raises(V.InvalidValueError, match="R must be positive definite, got smallest eigenvalue"):
             V.check_positive_definite("R", scale * torch.diag(torch.tensor([1.0, 1e-20], dtype=F64)))
         V.check_positive_semidefinite("Q", scale * torch.diag(torch.tensor([1.0, -1e-20], dtype=F64)))
-        with pytest.raises(V.InvalidValueError, match="Q must be positive semidefinite, got smallest eigenvalue -1e-06"):
+        with pytest.raises(V.InvalidValueError, match="Q must be positive semidefinite, got smallest "
+                                                      "eigenvalue -1e-06"):
             V.check_positive_semidefinite("Q", torch.diag(torch.tensor([1.0, -1e-6], dtype=F64)))
 
     def test_float32_floor_is_wider(self):

@@ -199,10 +199,9 @@ class LQSystem:
                noise_scale: float = 0.1, target_radius: float = 0.95, dtype=torch.float64) -> "LQSystem":
         """A random system whose zero gain is mean-square stable: ρ(γ𝓛_0) = ``target_radius``².
 
-        (𝓛_0 is the closed-loop operator of docs/theory.md §2 at K = 0.)
-
-        A and C are drawn, then scaled together by the one factor s that gives
-        ρ(γ s²(A⊗A + Σ C_i⊗C_i)) = target_radius² (the operator is homogeneous of degree 2 in s).
+        𝓛_0 is the closed-loop operator of docs/theory.md §2 at K = 0.  A and C are drawn, then
+        scaled together by the one factor s that gives ρ(γ s²(A⊗A + Σ C_i⊗C_i)) = target_radius²
+        (the operator is homogeneous of degree 2 in s).
         The ridges 0.1·I in Q and 0.5·I in R keep Q ≻ 0 and R well conditioned whatever the draw.
         Handy for tests and benchmarks; every draw comes from ``generator`` (a CPU torch.Generator).
 
