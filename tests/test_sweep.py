@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import pathlib
 import signal
 import subprocess
 import sys
@@ -21,8 +22,10 @@ from torch_lq.trainers import api
 
 #: A scalar system with a short default horizon (γ = 0.5), fast for SB-RPG.
 SCALAR = 'A = [[0.9]]\nB = [[1.0]]\nQ = [[1.0]]\nR = [[1.0]]\ngamma = 0.5\ntau = 0.1\n'
-#: Open-loop unstable (ρ(γ𝓛_0) = 3.6): the default K = 0 is not admissible, so training it raises.
+#: Open-loop unstable (ρ(γ𝓛_0) = 3.6): the default K = 0 is not admissible, so train refuses it up front.
 UNSTABLE = 'A = [[2.0]]\nB = [[1.0]]\nQ = [[1.0]]\nR = [[1.0]]\ngamma = 0.9\ntau = 0.1\n'
+#: A 3-state system on which rpg's fixed step η = 0.5 makes Σ indefinite at iteration 1: a cell that raises.
+RANDOM_3X2 = (pathlib.Path(__file__).resolve().parents[1] / "examples" / "random_3x2.toml").read_text()
 
 #: 2 systems × 2 seeds × 2 budgets of sbrpg, and rpg (no seed, no budget: one cell per system).
 GRID = '''systems = ["paper", "scalar.toml"]
@@ -37,6 +40,7 @@ iterations = 3
 def write_grid(directory, text: str, name: str = "grid.toml"):
     (directory / "scalar.toml").write_text(SCALAR)
     (directory / "unstable.toml").write_text(UNSTABLE)
+    (directory / "random_3x2.toml").write_text(RANDOM_3X2)
     path = directory / name
     path.write_text(text)
     return path
@@ -90,6 +94,7 @@ class TestGrid:
         (GRID.replace("seeds = [0, 1]", "seeds = []"), "'seeds' must be a non-empty list"),
         (GRID.replace("seeds = [0, 1]", "seeds = [0, 0]"), "'seeds' lists 0 more than once"),
         (GRID.replace("seeds = [0, 1]", "seeds = [0.5]"), "'seeds' must hold ints"),
+        (GRID.replace("seeds = [0, 1]", "seeds = [-1]"), "seed must be an integer in [0, 2**63), got -1"),
         (GRID.replace("budgets = [10000, 20000]", ""), "missing key 'budgets'"),
         (GRID.replace("budgets = [10000, 20000]", "budgets = [0]"), "'budgets' must be positive"),
         (GRID.replace('"scalar.toml"', '"missing.toml"'), "system 'missing.toml' does not load"),
@@ -97,6 +102,10 @@ class TestGrid:
         (GRID.replace("iterations = 3", "iteration = 3"), "options.rpg has unknown key 'iteration'"),
         (GRID + "[options.ipo]\niterations = 1\n", "options for 'ipo', which is not in 'algos'"),
         ("systems = [", "is not valid TOML"),
+        (GRID.replace('"scalar.toml"', '"unstable.toml"'), "system 'unstable.toml', algo 'sbrpg', budget 10000, "
+                                                           "options {}: K = 0 (the default initial gain) is not admissible"),
+        (GRID.replace("iterations = 3", "iterations = -1"), "algo 'rpg', options {\"iterations\":-1}: iterations must be"),
+        (GRID.replace("budgets = [10000, 20000]", "budgets = [10]"), "budget 10, options {}: "),
     ])
     def test_bad_grid_is_refused_before_any_cell_runs(self, tmp_path, capsys, text, match):
         grid = write_grid(tmp_path, text)
@@ -171,16 +180,16 @@ class TestSweep:
         assert without_wall(after) == expected
 
     def test_failed_cell_is_recorded_and_the_others_finish(self, local_ray, tmp_path, capsys):
-        grid = write_grid(tmp_path, 'systems = ["unstable.toml", "paper"]\nalgos = ["ipo"]\nseeds = [0]\n'
-                                    'budgets = [1]\n[options.ipo]\niterations = 2\n')
+        grid = write_grid(tmp_path, 'systems = ["random_3x2.toml", "paper"]\nalgos = ["rpg"]\nseeds = [0]\n'
+                                    'budgets = [1]\n[options.rpg]\niterations = 2\n')
         out = tmp_path / "out"
         assert run_cli("sweep", str(grid), "--out", str(out), "--executor", "ray", "--json") == 3
         summary = json.loads(capsys.readouterr().out)
         assert (summary["done"], summary["failed"], summary["failed_total"]) == (1, 1, 1)
         rows = {row["system"]: row for row in read_results(out / "results.csv")}
         assert rows["paper"]["status"] == "ok" and rows["paper"]["iterations"] == "2"
-        failed = rows["unstable.toml"]
-        assert failed["status"] == "failed" and failed["error"].startswith("UnstableGainError: ")
+        failed = rows["random_3x2.toml"]
+        assert failed["status"] == "failed" and failed["error"].startswith("NonPositiveDefiniteError: iteration 1")
         assert "\n" not in failed["error"] and failed["relative_error"] == failed["curve"] == ""
         assert run_cli("sweep", str(grid), "--out", str(out), "--executor", "ray", "--json") == 3  # still failed
         assert json.loads(capsys.readouterr().out)["skipped"] == 2
@@ -227,6 +236,13 @@ class TestResults:
                 reached = True
         assert reached and (tmp_path / "f.txt").read_text() == "complete\n"
         assert os.listdir(tmp_path) == ["f.txt"]
+
+
+    def test_two_sweeps_cannot_share_a_directory(self, tmp_path):
+        with results_module.ResultsFile(tmp_path / "out"):
+            with pytest.raises(ValueError, match="is in use by another sweep"):
+                results_module.ResultsFile(tmp_path / "out")
+        results_module.ResultsFile(tmp_path / "out").close()  # released
 
 
 class TestReport:

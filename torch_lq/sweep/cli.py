@@ -10,6 +10,7 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 
 __all__ = ["add_sweep_commands"]
 
@@ -45,8 +46,8 @@ def add_sweep_commands(subparsers) -> None:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> None:
-    from torch_lq.sweep.grid import load_grid
-    from torch_lq.sweep.results import ResultsFile
+    from torch_lq.sweep.grid import KEY_COLUMNS, load_grid
+    from torch_lq.sweep.results import read_results
     from torch_lq.sweep.runner import run_sweep
 
     try:
@@ -60,7 +61,9 @@ def _cmd_sweep(args: argparse.Namespace) -> None:
     except ValueError as err:
         _fail(f"python -m torch_lq sweep: {err}", 2)
     except KeyboardInterrupt:
-        recorded = sum(cell.key in ResultsFile(args.out).rows for cell in grid.cells)
+        path = Path(args.out) / "results.csv"
+        keys = {tuple(row[c] for c in KEY_COLUMNS) for row in read_results(path)} if path.exists() else set()
+        recorded = sum(cell.key in keys for cell in grid.cells)
         _fail(f"python -m torch_lq sweep: interrupted; {recorded} of {len(grid.cells)} cells are recorded in "
               f"{args.out}/results.csv; run the same command again to resume", 130)
     _print(summary, args.json)

@@ -169,7 +169,9 @@ def _import_ray():
 
 
 def make_executor(kind: str, workers: int | None, ray_address: str | None = None):
-    """The executor named ``kind`` (one of :data:`EXECUTORS`)."""
+    """The executor named ``kind`` (one of :data:`EXECUTORS`); ValueError for a bad argument."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
     if kind == "process":
         if ray_address is not None:
             raise ValueError("--ray-address applies to --executor ray only")

@@ -24,6 +24,7 @@ from typing import Any, Mapping
 
 from torch_lq.system import LQSystem
 from torch_lq.trainers import api
+from torch_lq.trainers.common import check_seed
 
 __all__ = ["Cell", "Grid", "load_grid", "KEY_COLUMNS"]
 
@@ -79,7 +80,9 @@ def load_grid(path: str | Path) -> Grid:
     Raises:
         ValueError: the file cannot be read or parsed, has an unknown or missing key, an empty or
             ill-typed axis, a duplicated value, an algorithm not in the registry, options for an
-            algorithm not in ``algos`` or that it does not accept, or a system that does not load.
+            algorithm not in ``algos`` or that it does not accept, a system that does not load, or
+            a cell that ``train`` would refuse (a bad option value, a budget below one batch, an
+            initial gain K = 0 that is not admissible for the system).
     """
     path = Path(path)
     data = _read(path)
@@ -97,12 +100,36 @@ def load_grid(path: str | Path) -> Grid:
     if any(b < 1 for b in budgets):
         raise ValueError(f"{where}: 'budgets' must be positive integers (environment steps), got {budgets}")
     options = _options(data.get("options", {}), algos, where)
-    loaded = {name: _load_system(name, path.parent, where).to_dict() for name in systems}
+    loaded = {name: _load_system(name, path.parent, where) for name in systems}
     cells = tuple(Cell(system, algo, seed, budget, variant)
                   for system in systems for algo in algos for variant in options[algo]
                   for seed in (seeds if api.ALGORITHMS[algo].takes_seed else (None,))
                   for budget in (budgets if api.ALGORITHMS[algo].takes_budget else (None,)))
-    return Grid(path=path, cells=cells, systems=loaded)
+    for seed in seeds:
+        _check(check_seed, where, seed)
+    checked = set()
+    for cell in cells:  # the checks do not depend on the seed: one per (system, algo, options, budget)
+        if (key := (cell.system, cell.algo, cell.options, cell.budget)) not in checked:
+            _check_cell(cell, loaded[cell.system], where)
+            checked.add(key)
+    return Grid(path=path, cells=cells, systems={name: system.to_dict() for name, system in loaded.items()})
+
+
+def _check_cell(cell: Cell, system: LQSystem, where: str) -> None:
+    """Every check ``train`` makes before it works (:func:`torch_lq.trainers.api.prepare`): option
+    values, a budget too small for one batch, an initial gain that is not admissible, ..."""
+    budget = "" if cell.budget is None else f", budget {cell.budget}"
+    _check(api.prepare, f"{where}: system {cell.system!r}, algo {cell.algo!r}{budget}, options {cell.options}",
+           system, cell.algo, seed=0 if cell.seed is None else cell.seed, budget=cell.budget,
+           options=json.loads(cell.options))
+
+
+def _check(function, where: str, *args, **kwargs) -> None:
+    """Call ``function``; its ValueError/TypeError becomes a ValueError prefixed with ``where``."""
+    try:
+        function(*args, **kwargs)
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"{where}: {str(err).strip().splitlines()[0]}") from None
 
 
 def _text(value: int | None) -> str:

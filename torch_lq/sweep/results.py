@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import fcntl
 import io
 import math
 import os
@@ -21,7 +22,7 @@ import signal
 import tempfile
 import threading
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterator
 
 from torch_lq.sweep.grid import KEY_COLUMNS, Cell
 
@@ -37,11 +38,14 @@ _TEMP_PREFIX = ".sweep-"
 class ResultsFile:
     """``DIR/results.csv`` as a mapping from a cell's key (:attr:`Cell.key`) to its row.
 
-    Opening it creates ``DIR`` and ``DIR/curves``, removes temporary files a killed driver left,
-    and reads the rows already there (a rerun skips those cells).
+    Opening it creates ``DIR`` and ``DIR/curves``, takes ``DIR/.lock`` (an ``flock`` held until
+    :meth:`close`, released by the system if the driver dies) so that two sweeps cannot write one
+    directory, removes temporary files a killed driver left and reads the rows already there (a
+    rerun skips those cells).  Use it as a context manager.
 
     Raises:
-        ValueError: ``DIR`` is a file, or ``DIR/results.csv`` does not have the columns :data:`RESULT_COLUMNS`.
+        ValueError: ``DIR`` is a file, another sweep holds ``DIR``, or ``DIR/results.csv`` does not
+            have the columns :data:`RESULT_COLUMNS`.
     """
 
     def __init__(self, directory: str | Path):
@@ -49,13 +53,33 @@ class ResultsFile:
         if self.directory.exists() and not self.directory.is_dir():
             raise ValueError(f"--out {str(self.directory)!r} is a file; give a directory for results.csv and curves/")
         (self.directory / "curves").mkdir(parents=True, exist_ok=True)
-        for folder in (self.directory, self.directory / "curves"):
-            for stale in folder.glob(_TEMP_PREFIX + "*"):
-                stale.unlink()
-        self.path = self.directory / "results.csv"
-        self.rows: dict[tuple[str, ...], dict[str, str]] = {}
-        if self.path.exists():
-            self.rows = {tuple(row[c] for c in KEY_COLUMNS): row for row in read_results(self.path)}
+        self._lock = open(self.directory / ".lock", "w")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            for folder in (self.directory, self.directory / "curves"):
+                for stale in folder.glob(_TEMP_PREFIX + "*"):
+                    stale.unlink()
+            self.path = self.directory / "results.csv"
+            self.rows: dict[tuple[str, ...], dict[str, str]] = {}
+            if self.path.exists():
+                self.rows = {tuple(row[c] for c in KEY_COLUMNS): row for row in read_results(self.path)}
+        except BlockingIOError:
+            self.close()
+            raise ValueError(f"--out {str(self.directory)!r} is in use by another sweep (wait for it to end, "
+                             f"or give another directory)") from None
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Release ``DIR`` (the lock)."""
+        self._lock.close()
+
+    def __enter__(self) -> "ResultsFile":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def finished(self, *, retry_failed: bool = False) -> set[tuple[str, ...]]:
         """The keys of the recorded cells (with ``retry_failed``: only those that succeeded)."""
@@ -116,8 +140,11 @@ def _signals_held() -> Iterator[None]:
         yield
         return
     received: list[int] = []
-    holding: Callable = lambda signum, frame: received.append(signum)  # noqa: E731
-    previous = {s: signal.signal(s, holding) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def hold(signum, frame):
+        received.append(signum)
+
+    previous = {s: signal.signal(s, hold) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:

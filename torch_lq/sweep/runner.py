@@ -37,22 +37,23 @@ def run_sweep(grid: Grid, out: str | Path, *, executor: str = "process", workers
         ``failed_total`` (cells of the grid whose row says failed), ``wall_s`` and ``results`` (the path).
     """
     start = time.perf_counter()
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be a positive integer (intra-op threads per worker), got {threads!r}")
     pool = make_executor(executor, workers, ray_address)
-    results = ResultsFile(out)
-    finished = results.finished(retry_failed=retry_failed)
-    todo = [cell for cell in grid.cells if cell.key not in finished]
-    done = failed = 0
-    if todo:
-        with _sigterm_as_interrupt(), \
-                tqdm.tqdm(total=len(todo), desc="sweep", unit="cell", file=sys.stderr, disable=not progress) as bar, \
-                pool:
-            tasks = ((cell, grid.systems[cell.system], threads) for cell in todo)
-            for cell, outcome in pool.imap_unordered(tasks):
-                results.record(cell, outcome)
-                done, failed = (done + 1, failed) if outcome["status"] == "ok" else (done, failed + 1)
-                bar.set_postfix(failed=failed)
-                bar.update()
-    failed_total = sum(results.rows[cell.key]["status"] != "ok" for cell in grid.cells)
+    with ResultsFile(out) as results:
+        finished = results.finished(retry_failed=retry_failed)
+        todo = [cell for cell in grid.cells if cell.key not in finished]
+        done = failed = 0
+        if todo:
+            with _sigterm_as_interrupt(), pool, tqdm.tqdm(total=len(todo), desc="sweep", unit="cell", file=sys.stderr,
+                                                          disable=not progress) as bar:
+                tasks = ((cell, grid.systems[cell.system], threads) for cell in todo)
+                for cell, outcome in pool.imap_unordered(tasks):
+                    results.record(cell, outcome)
+                    done, failed = (done + 1, failed) if outcome["status"] == "ok" else (done, failed + 1)
+                    bar.set_postfix(failed=failed)
+                    bar.update()
+        failed_total = sum(results.rows[cell.key]["status"] != "ok" for cell in grid.cells)
     return dict(cells=len(grid.cells), done=done, failed=failed, skipped=len(grid.cells) - len(todo),
                 failed_total=failed_total, wall_s=time.perf_counter() - start, results=str(results.path))
 
