@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import torch
 
 from torch_lq.errors import ConvergenceError, UnstableGainError
-from torch_lq.exact.evaluation import _value, control_curvature
+from torch_lq.exact.evaluation import _value
+from torch_lq.exact.stage import control_curvature
 from torch_lq.exact.operator import as_gain, require_admissible, scaled_factors
 from torch_lq import linalg
 from torch_lq.linalg import effective_tol, fro_norm, is_stable_stack, radius_text, rounding_tol, trace
@@ -411,7 +412,8 @@ def _solution(system: LQSystem, scaled: LQSystem, scale: float, P: torch.Tensor,
     """Σ*, f* and the solution in the original costs from the verified P of the scaled system.
 
     f* = tr(P*X0) + [(τ/2)(log det M − n log(πτ)) + γ tr(P*W)] / (1 − γ), the value of f at
-    Σ* = (τ/2)M⁻¹ (tr(Σ*M) = τn/2; docs/theory.md §5), with log det M from a Cholesky factor.
+    Σ* = (τ/2)M⁻¹ (tr(Σ*M) = τn/2; docs/theory.md §5), with log det M from a Cholesky factor;
+    at τ = 0, Σ* = 0, and at γ = 1 (where τ = 0 and W = 0) f* = tr(P*X0) (docs/theory.md §11).
 
     Raises:
         ConvergenceError: τ > 0 and M(P*) is numerically singular (condition number above
@@ -437,7 +439,8 @@ def _solution(system: LQSystem, scaled: LQSystem, scale: float, P: torch.Tensor,
         Sigma, entropy = torch.zeros_like(M), 0.0
     f = scale * float(trace(P @ system.X0))
     noise = system.gamma * scale * float(trace(P @ system.W)) if system.W is not None else 0.0
-    f = f + (entropy + noise) / (1 - system.gamma)
+    if system.gamma < 1:                    # at γ = 1, τ = 0 and W = 0: f* = tr(P*X0) (docs/theory.md §11)
+        f = f + (entropy + noise) / (1 - system.gamma)
     P = scale * P
     if not (math.isfinite(f) and bool(torch.isfinite(P).all())):
         raise ConvergenceError(f"{method}: the optimal cost or P* overflows {system.dtype}")

@@ -1,17 +1,26 @@
-"""Truncated (l-step) cost and state covariance by the moment recursion (docs/theory.md §4).
+"""The finite-horizon (T-step) cost, its gradients and state covariance (docs/theory.md §4, §11).
 
-What SB-RPG's rollouts of length l estimate; finite for any K (no admissibility needed).
+What SB-RPG's rollouts of length l = T estimate, and the classic finite-horizon objective
+(γ = 1 included); finite for any K (no admissibility needed).  Forward moments and backward
+value matrices:
+
+    X_0 = X0,   X_{t+1} = 𝓛_K(X_t) + c_Σ                      (E[x_t x_tᵀ])
+    V_0 = 0,    V_{k+1} = Q + KᵀRK + γ𝓛_K*(V_k)               (k steps to go)
+
+    f_T = Σ_{t<T} γ^t (tr((Q + KᵀRK) X_t) + tr(ΣR) − τH(Σ))
+    ∇_K f_T = 2 Σ_{t<T} γ^t E(V_{T−t−1}) X_t,        E(V) = M(V) K − γBᵀVA
+    ∇_Σ f_T = Σ_{t<T} γ^t (M(V_{T−t−1}) − (τ/2) Σ⁻¹),  M(V) = R + γBᵀVB + γΣ_j D_jᵀVD_j
 """
 from __future__ import annotations
 
 import torch
 
-from torch_lq.exact.evaluation import entropy_cost, noise_injection
 from torch_lq.exact.operator import as_covariance, as_gain, factors
+from torch_lq.exact.stage import control_curvature, entropy_cost, noise_injection
 from torch_lq.linalg import apply_factors, trace
 from torch_lq.system import LQSystem
 
-__all__ = ["truncated_cost", "truncated_state_covariance"]
+__all__ = ["truncated_cost", "truncated_state_covariance", "truncated_gradients", "truncated_value_matrices"]
 
 
 def _moments(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor, horizon: int):
@@ -52,3 +61,38 @@ def truncated_state_covariance(system: LQSystem, K: torch.Tensor, Sigma: torch.T
     for t, X in _moments(system, K, Sigma, horizon):
         total = total + system.gamma ** t * X
     return total
+
+
+def truncated_value_matrices(system: LQSystem, K: torch.Tensor, horizon: int) -> list[torch.Tensor]:
+    """[V_0, …, V_{T−1}]: V_0 = 0, V_{k+1} = Q + KᵀRK + γ𝓛_K*(V_k), the cost-to-go matrix with k
+    steps left (tr(V_T X0) is the state part of the T-step cost; docs/theory.md §11)."""
+    K, horizon = as_gain(system, K), _check_horizon(horizon)
+    F = factors(system, K)
+    Q_K = system.Q + K.mT @ system.R @ K
+    V = [torch.zeros_like(Q_K)]
+    for _ in range(horizon - 1):
+        V.append(Q_K + system.gamma * apply_factors(F.mT, V[-1]))
+    return V
+
+
+def truncated_gradients(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor,
+                        horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(∇_K f_T, ∇_Σ f_T) of the T-step cost (module docstring; docs/theory.md §11), T = ``horizon``.
+
+    Each term of the sum is the one-step policy gradient at time t with the cost-to-go
+    V_{T−t−1} of the steps that remain.  Batched over the leading dimensions of K and Σ; finite
+    for any K.  ∇_Σ is symmetric.
+    """
+    K, Sigma, horizon = as_gain(system, K), as_covariance(system, Sigma), _check_horizon(horizon)
+    V = truncated_value_matrices(system, K, horizon)
+    g, BT = system.gamma, system.B.mT
+    grad_K, grad_Sigma = 0.0, 0.0
+    for t, X in _moments(system, K, Sigma, horizon):
+        Vt = V[horizon - t - 1]
+        M = control_curvature(system, Vt)
+        grad_K = grad_K + g ** t * 2 * (M @ K - g * BT @ Vt @ system.A) @ X
+        grad_Sigma = grad_Sigma + g ** t * M
+    if system.tau > 0:
+        grad_Sigma = grad_Sigma - 0.5 * system.tau * sum(g ** t for t in range(horizon)) * torch.linalg.inv(Sigma)
+    grad_Sigma = grad_Sigma.expand(*torch.broadcast_shapes(K.shape[:-2], Sigma.shape[:-2]), *Sigma.shape[-2:])
+    return grad_K, (grad_Sigma + grad_Sigma.mT) / 2
