@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import pathlib
 import subprocess
 import sys
 import textwrap
@@ -190,3 +191,11 @@ class TestCLI:
         system = LQSystem.paper()
         expected = monte_carlo_cost(system, *_policy_params(system), rollouts=256, steps=5, seed=2)
         assert code == 0 and (result["mean_cost"], result["stderr"]) == pytest.approx(expected, rel=1e-12)
+
+    def test_readme_example_prints_the_same_digits(self, capsys):
+        """The README's `simulate` example (4096 × 20, seed 0): unchanged by the streaming estimator."""
+        policy = str(pathlib.Path(__file__).resolve().parents[1] / "examples" / "policy.json")
+        code, out = self._run(capsys, "simulate", "paper", "--policy", policy, "--rollouts", "4096",
+                              "--steps", "20", "--seed", "0", "--json")
+        assert code == 0 and json.loads(out.out) == {"mean_cost": 3.244445663147539, "stderr": 0.02793030780461512,
+                                                     "rollouts": 4096, "steps": 20}

@@ -117,9 +117,11 @@ def monte_carlo_cost(system: LQSystem, K, Sigma, *, rollouts: int, steps: int, s
 
     Random stream: one chunk (every run of up to ``chunk_size`` rollouts) is an ``LQEnv`` seeded with
     ``seed``, drawing exactly what ``env.rollout(steps, policy)`` draws, so its per-trajectory costs
-    are those of the stored-rollout estimator (summed in another order: equal to rounding).  With
-    several chunks, chunk 0 is seeded with ``seed`` and chunk i ≥ 1 with the i-th draw of a
-    generator seeded with ``seed``: independent trajectories, the same estimator.
+    are those of the stored-rollout estimator (summed in another order: equal to rounding), and its
+    mean and stderr are computed as that estimator computed them (the README's ``simulate`` example
+    prints the same digits).  With several chunks, chunk 0 is seeded with ``seed`` and chunk i ≥ 1
+    with the i-th draw of a generator seeded with ``seed``: independent trajectories, the same
+    estimator, the chunks' means and squared deviations pooled exactly.
 
     Returns:
         (mean, stderr) as floats (stderr from the unbiased variance, chunks combined exactly);
@@ -144,7 +146,7 @@ def monte_carlo_cost(system: LQSystem, K, Sigma, *, rollouts: int, steps: int, s
         diverged += int((~torch.isfinite(costs)).sum())
         if diverged:
             continue
-        # Chan et al.'s pairwise update of the mean and the sum of squared deviations
+        # Chan, Golub & LeVeque's pairwise update of the mean and the sum of squared deviations
         chunk_mean = float(costs.mean())
         chunk_m2 = float((costs - chunk_mean).square().sum())
         delta, total = chunk_mean - mean, count + chunk
@@ -155,4 +157,6 @@ def monte_carlo_cost(system: LQSystem, K, Sigma, *, rollouts: int, steps: int, s
         warnings.warn(f"{diverged} of {rollouts} trajectories diverged (state beyond "
                       f"{env.divergence_threshold:.3g}); the cost is infinite", RuntimeWarning, stacklevel=2)
         return math.inf, math.inf
+    if len(sizes) == 1:             # the stored-rollout estimator's own arithmetic: the same digits as before
+        return float(costs.mean()), float(costs.std() / math.sqrt(rollouts))
     return mean, math.sqrt(m2 / (rollouts - 1)) / math.sqrt(rollouts)
