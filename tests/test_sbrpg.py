@@ -260,6 +260,21 @@ class TestTrainer:
         result = train_sbrpg(paper_system, budget=200_000, seed=0, **PAPER_SETTINGS)
         assert result.env_steps <= 200_000 and 0 < result.relative_error < result.history[0]["rel_error"]
 
+    def test_batches_come_from_iterating_the_collector(self, paper_system):
+        """Issue 11 §4: the loop is ``for batch in collector`` (hooks, update_policy_weights_ included)."""
+        trainer = SBRPGTrainer(paper_system, budget=20_000, rollouts=10, seed=0)
+        yielded, original = [], trainer.collector.iterator
+
+        def iterator():
+            for batch in original():
+                yielded.append(batch.batch_size)
+                yield batch
+
+        trainer.collector.iterator = iterator
+        for _ in range(3):
+            trainer.step()
+        assert len(yielded) == 3 and trainer.collector.frames == 3 * trainer.collector.frames_per_batch
+
     def test_bad_settings(self, paper_system):
         with pytest.raises(ValueError, match="step_rule"):
             SBRPGTrainer(paper_system, budget=10, step_rule="adam")

@@ -19,6 +19,7 @@ from typing import Any, Sequence
 import torch
 
 from torch_lq import errors, exact
+from torch_lq._validation import ValidationError
 from torch_lq.system import LQSystem
 
 __all__ = ["main", "load_system", "load_policy"]
@@ -292,8 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Exit status: 0 success, 2 refused (bad argument or input, or named numerical trouble; one stderr
-    line), 3 a training run returned a policy that is not mean-square stabilising (its output is still
+    """Exit status: 0 success, 2 refused (bad argument or input — UsageError, the library's
+    ValidationError, a ValueError/TypeError from a training run's checks — or the named numerical trouble
+    of :mod:`torch_lq.errors`; one stderr line; anything else is a bug and shows its traceback), 3 a training run returned a policy that is not mean-square stabilising (its output is still
     printed), 130 interrupted (SIGINT/SIGTERM; the checkpoint in --out is current)."""
     from torch_lq.errors import __all__ as error_names
 
@@ -314,6 +316,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt as err:
         print(f"{command}: {err}" if str(err) else f"{command}: interrupted", file=sys.stderr)
         return 130
+    except ValidationError as err:       # an argument the library refused (the message names it)
+        print(f"{command}: {err}", file=sys.stderr)
+        return 2
     except library_errors as err:
         print(f"{command}: {type(err).__name__}: {err}", file=sys.stderr)
         return 2

@@ -25,7 +25,8 @@ that defines the trainer or here; the CLI's ``--algo`` choices are ``sorted(ALGO
   the initial policy), keys :data:`~torch_lq.trainers.common.HISTORY_COLUMNS` (``K_error`` and
   ``Sigma_error`` are squared Frobenius distances to the optimum; ``lr_K``/``lr_Sigma`` of row 0 are
   the step sizes the first update will use, or NaN where not known before the update, which the CSV
-  writes as an empty cell), ``env_steps`` and ``optimum``;
+  writes as an empty cell), ``env_steps``, ``optimum`` and, if it ended early (e.g. divergence
+  detected), ``stopped`` (one line saying why);
 - if ``resumable``: call ``recorder.record(row)`` for every history row (row 0 included) and
   ``recorder.tick(state)`` once per completed iteration with a zero-argument callable returning its
   full state (``torch.save``-able with ``weights_only=True``: tensors, numbers, strings, lists, dicts;
