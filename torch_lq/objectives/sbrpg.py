@@ -11,11 +11,16 @@ from torchrl.objectives import LossModule
 from torch_lq.errors import DivergedRolloutError
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
 from torch_lq.modules.policy import GaussianLinearPolicy
+from torch_lq.objectives.pathwise_cv import PathwiseControlVariate, trajectory_moments
 
-__all__ = ["PULLBACKS", "SBRPGLoss"]
+__all__ = ["PULLBACKS", "CONTROL_VARIATES", "SBRPGLoss"]
 
 #: The Σ pull-backs of docs/theory.md §7.2–§7.3: the exact inverse of the Cholesky map, and the paper's ½L⁻¹ĝ_L.
 PULLBACKS = ("cholesky", "paper")
+
+#: ``control_variates`` values: none, the policy-noise features fitted within the batch, and the
+#: pathwise control variates of :mod:`torch_lq.objectives.pathwise_cv` (fitted across batches).
+CONTROL_VARIATES = ("none", "noise", "pathwise")
 
 
 class SBRPGLoss(LossModule):
@@ -38,7 +43,7 @@ class SBRPGLoss(LossModule):
     - ``pullback="paper"``: Ĝ = sym(½ L⁻¹ ĝ_L), the paper's formula symmetrised (docs/theory.md §7.3:
       it halves off-diagonal entries for diagonal L), kept to show the difference.
 
-    **Control variates** (``control_variates=True``, two-point batches only).  The learner knows its
+    **Control variates** (``control_variates="noise"`` or ``True``, two-point batches only).  The learner knows its
     own action noise ε_t (u_t = −Kx_t + Lε_t), which is independent of x_t with E[ε_t ε_tᵀ] = I, so
     W_i = Σ_t γ^t ε_t x_tᵀ and E_i = Σ_t γ^t (ε_t ε_tᵀ − I) have mean zero, whatever the system.
     They carry most of the noise of the antithetic differences: expanding u_t^±ᵀRu_t^± gives
@@ -49,6 +54,14 @@ class SBRPGLoss(LossModule):
     unbiased); where the cross-fitted residuals are not smaller than the raw differences the
     features are not used.  On the paper's system this removes 50–99 % of the variance; on systems
     dominated by dynamics noise it does little.  No system matrix enters: β is estimated.
+
+    **Pathwise control variates** (``control_variates="pathwise"``, two-point batches collected with
+    ``store_rollouts=True``): a fitted linear prediction Y_i of each pair's pathwise gradient from the
+    rollouts' states and noise, subtracted from the pair and its mean added back
+    (:mod:`torch_lq.objectives.pathwise_cv`, docs/theory.md §8); its coefficients are fitted on the other
+    half of the batch and on the previous batches, so the loss keeps running normal equations (buffers
+    of its ``state_dict``).  It includes the noise features above and, on systems with dynamics noise,
+    removes about 70 % of the variance where they remove none.
 
     ``loss_objective`` has the value mean_i f̂_i and, as in :class:`~torch_lq.objectives.RPGLoss`,
     the surrogate gradients that :class:`~torch_lq.optim.PolicyOptimizer` turns into the updates
@@ -81,7 +94,10 @@ class SBRPGLoss(LossModule):
         gamma: discount γ.
         tau: temperature τ ≥ 0.
         pullback: ``"cholesky"`` or ``"paper"``.
-        control_variates: use the noise control variates (needs two-point batches).
+        control_variates: ``"none"`` (or False), ``"noise"`` (or True) or ``"pathwise"`` (all but
+            ``"none"`` need two-point batches; ``"pathwise"`` also the stored rollouts).
+        lags: future states in the pathwise costate model (``"pathwise"`` only).
+        forget: forgetting factors of the pathwise fit's running normal equations (``"pathwise"`` only).
 
     Raises (from forward):
         DivergedRolloutError: a rollout cost or state moment, or an estimate made from them, is not finite.
@@ -122,6 +138,9 @@ class SBRPGLoss(LossModule):
         env_steps: NestedKey = ("collector", "env_steps")
         noise_state: NestedKey = "discounted_noise_state"
         noise_moment: NestedKey = "discounted_noise_moment"
+        observation: NestedKey = "observation"
+        action_noise: NestedKey = "action_noise"
+        next_observation: NestedKey = ("next", "observation")
 
     default_keys = _AcceptedKeys
     default_value_estimator = None
@@ -130,7 +149,7 @@ class SBRPGLoss(LossModule):
                 "variance_ratio_Sigma", "rollouts", "env_steps"]
 
     def __init__(self, policy: GaussianLinearPolicy, *, gamma: float, tau: float, pullback: str = "cholesky",
-                 control_variates: bool = False) -> None:
+                 control_variates: bool | str = False, lags: int = 3, forget: tuple[float, ...] = (0.5, 0.95)) -> None:
         if not isinstance(policy, GaussianLinearPolicy):
             raise TypeError(f"policy must be a GaussianLinearPolicy, got {type(policy).__name__}")
         if policy.K.ndim != 2:
@@ -141,14 +160,28 @@ class SBRPGLoss(LossModule):
             raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
         if tau < 0:
             raise ValueError(f"tau must be ≥ 0, got {tau!r}")
+        mode = {False: "none", True: "noise"}[control_variates] if isinstance(control_variates, bool) \
+            else control_variates
+        if mode not in CONTROL_VARIATES:
+            raise ValueError(f"control_variates must be a bool or one of {CONTROL_VARIATES}, got {control_variates!r}")
+        if isinstance(lags, bool) or not isinstance(lags, int) or lags < 1:
+            raise ValueError(f"lags must be a positive integer, got {lags!r}")
         super().__init__()
         self.convert_to_functional(policy, "actor_network")
         self.gamma, self.tau, self.pullback = float(gamma), float(tau), pullback
-        self.control_variates = bool(control_variates)
+        self.control_variates, self.lags = mode, lags
+        if mode == "pathwise":
+            n, m = policy.K.shape
+            opts = dict(forget=forget, dtype=policy.K.dtype, device=policy.K.device)
+            self.pathwise_K = PathwiseControlVariate(n, m, n, (lags + 1) * m, lower=False, **opts)
+            self.pathwise_L = PathwiseControlVariate(n, n, n + m, lags * m, lower=True, **opts)
 
     @property
     def in_keys(self) -> list:
-        names = [name for name in vars(self._AcceptedKeys()) if self.control_variates or not name.startswith("noise")]
+        rollout_keys = ("observation", "action_noise", "next_observation")
+        names = [name for name in vars(self._AcceptedKeys())
+                 if (self.control_variates == "noise" or not name.startswith("noise"))
+                 and (self.control_variates == "pathwise" or name not in rollout_keys)]
         return [getattr(self.tensor_keys, name) for name in names]
 
     def _get(self, batch: TensorDictBase, name: str) -> torch.Tensor:
@@ -184,8 +217,10 @@ class SBRPGLoss(LossModule):
         L = self._get(batch, "scale_tril").reshape(-1, *dL.shape[-2:])[0]
         horizon = batch.shape[-1]
         d_L = dL.shape[-1] * (dL.shape[-1] + 1) // 2
-        if self.control_variates:
+        if self.control_variates == "noise":
             (grad_K, ratio_K), (grad_L, ratio_L) = self._antithetic_with_control_variates(batch, cost, dK, dL, d_L)
+        elif self.control_variates == "pathwise":
+            (grad_K, ratio_K), (grad_L, ratio_L) = self._antithetic_pathwise(batch, cost, dK, dL, d_L)
         else:
             grad_K = self._zeroth_order(cost, dK, "perturbation_K")
             grad_L = self._zeroth_order(cost, dL, "perturbation_L", dim=d_L)
@@ -220,19 +255,41 @@ class SBRPGLoss(LossModule):
         weights = cost[mask] / sq_norm[mask]
         return dim * (weights.view(-1, 1, 1) * delta[mask]).mean(0)
 
-    def _antithetic_with_control_variates(self, batch, cost, dK, dL, d_L):
-        """(ĝ_K, ratio), (ĝ_L, ratio) from the antithetic pairs with cross-fitted noise control variates."""
+    @staticmethod
+    def _blocks(batch, *tensors):
+        """Each per-rollout tensor [N, ...] as [4, pairs, ...] in the two-point layout (pairs over workers too)."""
         B = batch.shape[-2]
         if B % 4:
             raise ValueError(f"control variates need two-point batches ([..., 4M, l]), got {tuple(batch.shape)}")
-        blocks = lambda v: v.reshape(-1, 4, B // 4, *v.shape[1:]).transpose(0, 1).flatten(1, 2)   # noqa: E731
-        f, dK, dL = blocks(cost), blocks(dK), blocks(dL)
-        W = blocks(self._get(batch, "noise_state").sum(-3).flatten(0, -3))            # Σ_t γ^t ε_t x_tᵀ
-        E = blocks(self._get(batch, "noise_moment").sum(-3).flatten(0, -3))           # Σ_t γ^t (ε_t ε_tᵀ − I)
+        return [v.reshape(-1, 4, B // 4, *v.shape[1:]).transpose(0, 1).flatten(1, 2) for v in tensors]
+
+    @staticmethod
+    def _check_two_point(dK, dL):
         U, V = dK[0], dL[2]
         if not (torch.equal(dK[1], -U) and torch.equal(dL[3], -V) and not dK[2:].any() and not dL[:2].any()):
             raise ValueError("control variates need the two-point layout [K+U, K−U, (K, L+V), (K, L−V)] of "
                              "PerturbedRolloutCollector(estimator='two_point')")
+        return U, V
+
+    def _antithetic_pathwise(self, batch, cost, dK, dL, d_L):
+        """(ĝ_K, ratio), (ĝ_L, ratio) from the antithetic pairs with the pathwise control variates."""
+        x, eps, x_next = (self._get(batch, name) for name in ("observation", "action_noise", "next_observation"))
+        flat = lambda v: v.flatten(0, -3)                                                      # noqa: E731
+        mom = trajectory_moments(flat(x), flat(eps), flat(x_next), gamma=self.gamma, lags=self.lags)
+        f, dK, dL, W, E, XE, SK, SL = self._blocks(batch, cost, dK, dL, mom["noise_state"], mom["noise_moment"],
+                                                  mom["state_noise"], mom["lead_state"], mom["lead_noise"])
+        U, V = self._check_two_point(dK, dL)
+        F0_L = torch.cat([E[2] + E[3], XE[2] + XE[3]], dim=-2)
+        est_K = self.pathwise_K((f[0] - f[1]) / 2, U, W[0] + W[1], (SK[2] + SK[3]) / 2, dim=U[0].numel())
+        est_L = self.pathwise_L((f[2] - f[3]) / 2, V, F0_L, (SL[0] + SL[1]) / 2, dim=d_L)
+        return est_K, est_L
+
+    def _antithetic_with_control_variates(self, batch, cost, dK, dL, d_L):
+        """(ĝ_K, ratio), (ĝ_L, ratio) from the antithetic pairs with cross-fitted noise control variates."""
+        W = self._get(batch, "noise_state").sum(-3).flatten(0, -3)             # Σ_t γ^t ε_t x_tᵀ
+        E = self._get(batch, "noise_moment").sum(-3).flatten(0, -3)            # Σ_t γ^t (ε_t ε_tᵀ − I)
+        f, dK, dL, W, E = self._blocks(batch, cost, dK, dL, W, E)
+        U, V = self._check_two_point(dK, dL)
         z_K = (U @ (W[0] + W[1]).mT).flatten(1)
         z_L = torch.cat([(V @ E[2]).flatten(1), (V @ (W[2] + W[3])).flatten(1)], dim=1)
         out = []

@@ -1,0 +1,169 @@
+"""Pathwise control variates for SB-RPG's antithetic estimates (docs/theory.md §8).
+
+With common random numbers, the half-difference of an antithetic pair is, to third order in the
+perturbation δ (δ = U for a K-pair, V for an L-pair), h = ½(f̂(θ+δ) − f̂(θ−δ)) = ⟨G_ω, δ⟩, where G_ω
+is the *pathwise* gradient of the cost of that noise realisation ω.  The two-point estimate
+(d/r²)·mean_i h_i δ_i pays for not knowing G_ω with a variance of about d·E‖G_ω‖²/N (d the
+dimension of θ); most of it is the direction-sampling noise of the d − 1 directions orthogonal to δ_i.
+
+A prediction Y_i of G_ω that does not depend on δ_i removes it without bias:
+
+    ĝ = mean_i Ȳ_i + (d/r²) · mean_i (h_i − ⟨δ_i, Y_i⟩) δ_i,        Y_i = Ȳ_i + Y⁰_i,
+
+because E[(d/r²)⟨δ, Y⟩δ] = E[Y] for δ uniform on the sphere of radius r in a d-dimensional space and
+independent of Y.  Y⁰_i collects the terms whose mean is known to be zero (they need not be added back),
+Ȳ_i the others.  The learner predicts G_ω by the linear model of the costate g_t = ∂cost/∂u_t,
+
+    g_t ≈ β_ε ε_t + β_x x_t + Σ_{k=1..lags} β_k x_{t+k},
+
+fitted by least squares to the pairs' half-differences (for a deterministic policy change u_t →
+u_t − U x_t, the exact g_t = 2Ru_t + γ(B + Σ D_j w_j)ᵀλ_{t+1} is of this form with λ_{t+1} ≈ 2P_K x_{t+1}
+plus the future's noise).  Its features, per pair i (γ^t-discounted sums over the rollout):
+
+- K-pairs, Y ∈ R^{n×m}: the own pair's Σ γ^t ε_t x_tᵀ (zero mean: the policy's noise ε_t is drawn
+  independently of x_t); the paired L-rollouts' Σ γ^t x_{t+k} x_tᵀ, k = 0..lags (same x₀ and noise,
+  no U_i); a constant;
+- L-pairs, Y lower triangular n×n: the own pair's Σ γ^t (ε_tε_tᵀ − I) and Σ γ^t x_t ε_tᵀ (zero mean);
+  the paired K-rollouts' Σ γ^t x_{t+k} ε_tᵀ, k = 1..lags; a constant (it absorbs the exact entropy
+  gradient, which is a function of V alone).
+
+The coefficients β are fitted, for each half of the pairs (even/odd), on the other half plus the
+previous batches' normal equations with a forgetting factor λ (λ ∈ ``forget``; the one with the smaller
+cross-fitted residual is used, and none when neither beats the plain differences), so the estimate of
+each half uses coefficients independent of its own data: unbiased for the gradient of the smoothed
+objective, for any β.  No system matrix enters: β is estimated.
+
+Measured (M = 100 pairs, at the optimum, MSE relative to the plain two-point estimate): on the paper's
+system ∇_K 0.07 and ∇_Σ 0.016 (the noise control variates alone: 0.11, 0.026); on the random 8×4 system of
+issue 15 ∇_K 0.3 and ∇_Σ 0.3 (noise control variates alone: 1.0, 1.0).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["trajectory_moments", "PathwiseControlVariate"]
+
+
+def _lagged(x: torch.Tensor, x_next: torch.Tensor, lags: int) -> torch.Tensor:
+    """[x_{t+1}, …, x_{t+lags}] at each step t (zero past the end of the rollout): [..., l, lags·m]."""
+    l, m = x.shape[-2:]
+    traj = torch.cat([x, x_next[..., -1:, :]], dim=-2)                 # x_0 … x_l
+    out = x.new_zeros(*x.shape[:-1], lags * m)
+    for k in range(1, lags + 1):
+        out[..., : l + 1 - k, (k - 1) * m: k * m] = traj[..., k:, :]
+    return out
+
+
+def trajectory_moments(x: torch.Tensor, eps: torch.Tensor, x_next: torch.Tensor, *, gamma: float,
+                       lags: int) -> dict[str, torch.Tensor]:
+    """The per-rollout discounted moments that the features are made of.
+
+    Args:
+        x: states x_t [..., l, m]; eps: the policy's noise ε_t [..., l, n]; x_next: x_{t+1} [..., l, m].
+        gamma: discount γ.  lags: the number of future states in the costate model.
+
+    Returns:
+        ``noise_state`` Σγ^t ε_t x_tᵀ [..., n, m], ``noise_moment`` Σγ^t (ε_tε_tᵀ − I) [..., n, n],
+        ``state_noise`` Σγ^t x_t ε_tᵀ [..., m, n], ``lead_state`` Σγ^t [x_t; x_{t+1}; …] x_tᵀ
+        [..., (lags+1)m, m] and ``lead_noise`` Σγ^t [x_{t+1}; …] ε_tᵀ [..., lags·m, n].
+    """
+    l, n = eps.shape[-2:]
+    w = gamma ** torch.arange(l, dtype=x.dtype, device=x.device)
+    lead = _lagged(x, x_next, lags)
+    eye = torch.eye(n, dtype=x.dtype, device=x.device)
+    return dict(noise_state=torch.einsum("t,...tn,...tm->...nm", w, eps, x),
+                noise_moment=torch.einsum("t,...tn,...tk->...nk", w, eps, eps) - w.sum() * eye,
+                state_noise=torch.einsum("t,...tm,...tn->...mn", w, x, eps),
+                lead_state=torch.einsum("t,...tp,...tm->...pm", w, torch.cat([x, lead], -1), x),
+                lead_noise=torch.einsum("t,...tp,...tn->...pn", w, lead, eps))
+
+
+class PathwiseControlVariate(nn.Module):
+    """The fitted prediction Y of the pathwise gradient for one kind of pair (module docstring).
+
+    Holds, per forgetting factor λ, the running normal equations Σ_batches λ^age zᵀz and zᵀh of
+    the features z_i = (vec δ_i F⁰_iᵀ, vec δ_i F¹_iᵀ, δ_i) as buffers (so they travel with the loss's
+    ``state_dict``).
+
+    Args:
+        n: rows of δ (the action dimension).
+        k: columns of δ (m for K-pairs, n for L-pairs).
+        p0, p1: rows of the zero-mean features F⁰ and of the added-back features F¹.
+        lower: δ and Y are lower triangular (L-pairs).
+        forget: the forgetting factors λ ∈ [0, 1) tried at each batch.
+        ridge: ridge ρ·mean(diag zᵀz) added to the normal equations.
+    """
+
+    def __init__(self, n: int, k: int, p0: int, p1: int, *, lower: bool, forget: Sequence[float] = (0.5, 0.95),
+                 ridge: float = 1e-6, dtype=torch.float64, device=None) -> None:
+        super().__init__()
+        if not forget or not all(0.0 <= lam < 1.0 for lam in forget):
+            raise ValueError(f"forget must be a non-empty sequence of factors in [0, 1), got {forget!r}")
+        if not ridge > 0:
+            raise ValueError(f"ridge must be > 0, got {ridge!r}")
+        self.n, self.k, self.p0, self.p1, self.lower = n, k, p0, p1, lower
+        self.forget, self.ridge = tuple(float(lam) for lam in forget), float(ridge)
+        if lower:
+            rows, cols = torch.tril_indices(n, n, device=device)
+        else:
+            rows, cols = torch.arange(n, device=device).repeat_interleave(k), torch.arange(k, device=device).repeat(n)
+        self.register_buffer("rows", rows, persistent=False)
+        self.register_buffer("cols", cols, persistent=False)
+        p = n * (p0 + p1) + len(rows)
+        self.register_buffer("gram", torch.zeros(len(self.forget), p, p, dtype=dtype, device=device))
+        self.register_buffer("moment", torch.zeros(len(self.forget), p, dtype=dtype, device=device))
+
+    def _features(self, delta: torch.Tensor, F0: torch.Tensor, F1: torch.Tensor) -> torch.Tensor:
+        return torch.cat([(delta @ F0.mT).flatten(1), (delta @ F1.mT).flatten(1), delta[:, self.rows, self.cols]], 1)
+
+    def _prediction(self, beta: torch.Tensor, F0: torch.Tensor, F1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Y⁰, Ȳ) for coefficients β: Y⁰ = β₀F⁰, Ȳ = β₁F¹ + C (lower triangle for L-pairs)."""
+        n, q0, q1 = self.n, self.n * self.p0, self.n * (self.p0 + self.p1)
+        C = beta.new_zeros(n, self.k)
+        C[self.rows, self.cols] = beta[q1:]
+        Y0 = beta[:q0].view(n, self.p0) @ F0
+        Y1 = beta[q0:q1].view(n, self.p1) @ F1 + C
+        return (Y0.tril(), Y1.tril()) if self.lower else (Y0, Y1)
+
+    @torch.no_grad()
+    def forward(self, h: torch.Tensor, delta: torch.Tensor, F0: torch.Tensor, F1: torch.Tensor, *,
+                dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The estimate ĝ [n, k] and the variance ratio Σ(h − ⟨δ, Y⟩)²/Σh² of the half-differences.
+
+        Args:
+            h: the pairs' half-differences ½(f̂(θ+δ_i) − f̂(θ−δ_i)) [N].
+            delta: the perturbations δ_i [N, n, k].
+            F0: zero-mean features [N, p0, k] (from the pair's own rollouts).
+            F1: other features [N, p1, k] (from rollouts that share ω_i but not δ_i).
+            dim: the dimension d of the perturbed parameter.
+
+        Updates the running normal equations with this batch (after using them).
+        """
+        sq_norm = (delta * delta).sum((-2, -1))
+        plain = dim * ((h / sq_norm).view(-1, 1, 1) * delta).mean(0)
+        best, best_ratio = plain, torch.ones((), dtype=h.dtype, device=h.device)
+        total = (h * h).sum().clamp_min(torch.finfo(h.dtype).tiny)
+        z = self._features(delta, F0, F1)
+        folds = (torch.arange(0, len(h), 2, device=h.device), torch.arange(1, len(h), 2, device=h.device))
+        if len(folds[1]) == 0:
+            return best, best_ratio
+        eye = torch.eye(z.shape[1], dtype=z.dtype, device=z.device)
+        for j, lam in enumerate(self.forget):
+            residual, added = torch.empty_like(h), torch.empty_like(delta)
+            for fit, apply in (folds, folds[::-1]):
+                gram = lam * self.gram[j] + z[fit].mT @ z[fit]
+                ridge = self.ridge * gram.diagonal().mean().clamp_min(torch.finfo(h.dtype).tiny)
+                beta = torch.linalg.solve(gram + ridge * eye, lam * self.moment[j] + z[fit].mT @ h[fit])
+                Y0, Y1 = self._prediction(beta, F0[apply], F1[apply])
+                residual[apply] = h[apply] - (delta[apply] * (Y0 + Y1)).sum((-2, -1))
+                added[apply] = Y1
+            ratio = (residual * residual).sum() / total
+            if ratio < best_ratio:
+                best = added.mean(0) + dim * ((residual / sq_norm).view(-1, 1, 1) * delta).mean(0)
+                best_ratio = ratio
+        self.gram.mul_(torch.tensor(self.forget, dtype=z.dtype, device=z.device).view(-1, 1, 1)).add_(z.mT @ z)
+        self.moment.mul_(torch.tensor(self.forget, dtype=z.dtype, device=z.device).view(-1, 1)).add_(z.mT @ h)
+        return best, best_ratio
