@@ -13,6 +13,11 @@ Two measurements on the paper's system with the policy K = 0.1, Σ = 0.5·I:
 
 Timings on a shared machine are noisy; the memory figures are not.
 
+Measured 2026-12-16 on the shared 2-core machine (peak RSS): imports 362 MB; streaming 4096 × 10 /
+× 1000 / × 3000: 369 / 369 / 370 MB; the stored rollout 4096 × 1000: 1457 MB; streaming 10⁶ × 200:
+630 MB (3.1039 ± 0.0016 against the exact 200-step cost 3.1016).  Speed, streaming / stored at
+65 536 × 50: 0.95 (min), 0.66 (median) under heavy contention; 0.51 in a quieter run.
+
 Usage: ``python benchmarks/bench_simulate.py [--rollouts 1000000] [--steps 200] [--repeats 5]``
 """
 from __future__ import annotations
