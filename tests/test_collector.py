@@ -204,7 +204,8 @@ class TestTorchRLOptions:
         make_env = functools.partial(PerturbedRolloutCollector.make_env, paper_system, rollouts=2, seed=0)
         kw = dict(frames_per_batch=8 * 5, max_frames_per_traj=5, gamma=0.5, tau=0.1, seed=0)
         from_list = PerturbedRolloutCollector([make_env], GaussianLinearPolicy(3, 1), **kw)
-        assert (from_list.rollout() == PerturbedRolloutCollector(make_env, GaussianLinearPolicy(3, 1), **kw).rollout()).all()
+        from_factory = PerturbedRolloutCollector(make_env, GaussianLinearPolicy(3, 1), **kw)
+        assert (from_list.rollout() == from_factory.rollout()).all()
         with pytest.raises(ValueError, match="or a list of exactly one, got a list of 2"):
             PerturbedRolloutCollector([make_env, make_env], GaussianLinearPolicy(3, 1), **kw)
 

@@ -11,15 +11,15 @@ Each batch evaluates M random perturbations of the current policy (K, Σ = L L�
 
 Design (why a :class:`~torchrl.collectors.BaseCollector` subclass and not a stock ``Collector``
 over an environment that carries the perturbation in its state): the stock collector steps the
-environment through TensorDicts, about 100–200 µs of Python per step (measured with TorchRL 0.14.1), which alone
-would take most of the 10 s budget of a 4·10⁶-step run.  Here one batch is a pure-tensor loop over
+environment through TensorDicts, about 100–200 µs of Python per step (measured with TorchRL 0.14.1),
+which alone would take most of the 10 s budget of a 4·10⁶-step run.  Here one batch is a pure-tensor loop over
 :meth:`LQEnv.step_tensors <torch_lq.envs.LQEnv.step_tensors>` (:func:`rollout_statistics`), about
 0.4 µs per transition at M = 100, and the collector still presents the standard interface: it
 iterates, counts ``frames_per_batch``/``total_frames`` in environment steps, yields TensorDicts in
 TorchRL's frames layout ``[rollouts, time]``, has ``set_seed``/``state_dict``/``load_state_dict``/
 ``update_policy_weights_``/``shutdown``, and it runs as the ``collector_class`` of TorchRL's
-``MultiSyncCollector`` (it accepts, and ignores where they do not apply, the options that the
-worker processes pass to their inner collector).
+``MultiSyncCollector`` and of ``RayCollector`` (each TorchRL collector option that they pass is
+honoured or refused: see ``_NO_EFFECT``/``_DEFAULT_ONLY`` below).
 """
 from __future__ import annotations
 
@@ -240,7 +240,9 @@ class PerturbedRolloutCollector(BaseCollector):
       repeated over time;
     - ``("policy", "K")``, ``("policy", "scale_tril")``: the unperturbed (K, L) the batch was drawn at;
     - ``("collector", "traj_ids")`` [B, l] and ``("collector", "env_steps")`` [B, l]: trajectory ids
-      (unique over the collector's life) and the collector's environment-step count after this batch;
+      (unique over the collector's life; across the workers of a multi-process collector when it
+      passes a shared ``traj_pool``, as ``MultiSyncCollector`` does) and the collector's
+      environment-step count after this batch;
     - with ``store_rollouts``: ``observation``, ``action``, ``action_noise``, ``action_log_prob``,
       ``("next", "reward")``, ``("next", "observation")``.
 

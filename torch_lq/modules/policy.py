@@ -271,7 +271,10 @@ class GaussianLinearPolicy(TensorDictModuleBase):
 
     @staticmethod
     def log_prob_tensors(noise: torch.Tensor, log_normalizer: torch.Tensor) -> torch.Tensor:
-        """log π(u|x) = −½|ε|² − log_normalizer [...] of u = −Kx + Lε, from ε [..., n] (docs/theory.md §1)."""
+        """log π(u|x) = −½|ε|² − log_normalizer [...] of u = −Kx + Lε, from ε [..., n].
+
+        docs/theory.md §1; ``log_normalizer`` is :meth:`log_normalizer`'s, broadcast against ε's batch.
+        """
         # −½|ε|² as a matrix-vector product: much faster on CPU than a sum over a short last dim
         return (noise * noise) @ noise.new_full((noise.shape[-1],), -0.5) - log_normalizer
 
