@@ -38,9 +38,12 @@ the exact cost; never to choose a step):
   the last accepted step and halves the scale.  Non-finite values never reach the parameters.
 - **Divergence, judged from rollouts alone.**  Every batch measures the cost of the current iterate
   (its mean f̂).  The iterate with the lowest measured cost so far is the *trusted* one.  A batch
-  whose mean f̂ is not finite, exceeds the lowest by more than ``divergence_factor``·|lowest|, or a
-  run of more than ``max_retries`` consecutive diverged batches, ends the run: the trainer
-  returns the trusted iterate instead of the average (``TrainResult.stopped`` says why).  Nothing
+  whose mean f̂ is not finite, exceeds the lowest by more than ``divergence_factor`` times the
+  cost's scale max(|lowest|, |first measured|) (so a cost near 0 does not make noise look like
+  divergence), or a run of more than ``max_retries`` consecutive diverged batches, ends the run:
+  the trainer returns the trusted iterate instead of the average (``TrainResult.stopped`` says why;
+  docs/theory.md §8, safeguards).  A measured cost is an estimate of the truncated l-step cost of a
+  neighbourhood of the iterate, so "trusted" means measured finite and lowest, not proven.  Nothing
   here uses the model; whether the returned policy is really admissible is judged exactly after
   the run, for reporting (``TrainResult.admissible``).  A horizon too short to see the dynamics
   (e.g. l = 1) cannot reveal instability: that run ends with ``admissible = False``.
@@ -206,6 +209,7 @@ class SBRPGTrainer:
         self.diverged_batches = 0
         self.trusted: tuple[float, torch.Tensor, torch.Tensor] | None = None   # (lowest f̂, K, Σ there)
         self.stopped: str | None = None
+        self.first_cost = math.nan         # the first measured cost: with the lowest, the cost's scale
         self.curvature: torch.Tensor | None = None
         self.previous: tuple[torch.Tensor, torch.Tensor] | None = None     # (K, Σ) before the last step
         self.K_avg, self.Sigma_avg = self.policy.K.detach().clone(), self.policy.Sigma.detach().clone()
@@ -246,14 +250,17 @@ class SBRPGTrainer:
 
     def _diverged(self, cost: float, K: torch.Tensor, Sigma: torch.Tensor) -> str | None:
         """Update the trusted iterate with this batch's measured cost; the reason to stop, if any."""
+        if self.trusted is None and math.isfinite(cost):
+            self.first_cost = cost
         if self.trusted is None or cost < self.trusted[0]:
             if math.isfinite(cost):
                 self.trusted = (cost, K, Sigma)
             return None if math.isfinite(cost) else f"iteration {self.iteration + 1}: the measured cost is {cost}"
         lowest = self.trusted[0]
-        if not cost - lowest <= self.divergence_factor * abs(lowest):
+        if not cost - lowest <= self.divergence_factor * max(abs(lowest), abs(self.first_cost)):
             return (f"iteration {self.iteration + 1}: the measured cost {cost:.6g} exceeds the lowest so far "
-                    f"({lowest:.6g}) by more than divergence_factor={self.divergence_factor:g} times its magnitude")
+                    f"({lowest:.6g}) by more than divergence_factor={self.divergence_factor:g} times the cost's "
+                    f"scale")
         return None
 
     # ------------------------------------------------------------------ one iteration
@@ -385,7 +392,7 @@ class SBRPGTrainer:
         trainer = dict(iteration=self.iteration, probe_steps=self.probe_steps, scale=self.scale,
                        rejected=self.rejected, curvature=self.curvature, previous=self.previous,
                        K_avg=self.K_avg, Sigma_avg=self.Sigma_avg, diverged_batches=self.diverged_batches,
-                       trusted=self.trusted, stopped=self.stopped,
+                       trusted=self.trusted, stopped=self.stopped, first_cost=self.first_cost,
                        probe_rng=None if self.probe_env is None else self.probe_env.rng.get_state())
         return copy.deepcopy(OrderedDict(settings=self.settings, policy=self.policy.state_dict(),
                                          optimizer=self.optimizer.state_dict(),
@@ -403,7 +410,8 @@ class SBRPGTrainer:
         self.curvature = None if t["curvature"] is None else t["curvature"].clone()
         self.previous = None if t["previous"] is None else tuple(x.clone() for x in t["previous"])
         self.K_avg, self.Sigma_avg = t["K_avg"].clone(), t["Sigma_avg"].clone()
-        self.diverged_batches, self.stopped = int(t["diverged_batches"]), t["stopped"]
+        self.diverged_batches, self.stopped, self.first_cost = (int(t["diverged_batches"]), t["stopped"],
+                                                                float(t["first_cost"]))
         self.trusted = None if t["trusted"] is None else (float(t["trusted"][0]), t["trusted"][1].clone(),
                                                           t["trusted"][2].clone())
         self._batches = iter(self.collector)
