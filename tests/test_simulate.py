@@ -159,6 +159,26 @@ class TestSizeLimits:
             monte_carlo_cost(*self._args(), **kwargs)
 
 
+class TestDiscountedCost:
+    def _rollout(self):
+        from tensordict import TensorDict
+
+        reward = -torch.ones(2, 3, 1, dtype=F64)
+        return TensorDict(next=TensorDict(reward=reward, batch_size=[2, 3]),
+                          action_log_prob=torch.zeros(2, 3, dtype=F64), batch_size=[2, 3])
+
+    def test_undiscounted_sum_is_accepted(self):
+        torch.testing.assert_close(discounted_cost(self._rollout(), 1.0, 0.1), torch.full((2,), 3.0, dtype=F64))
+
+    @pytest.mark.parametrize("gamma,tau,match", [(0.0, 0.1, r"gamma must be a finite number in \(0, 1\]"),
+                                                 (1.5, 0.1, r"gamma must be a finite number in \(0, 1\]"),
+                                                 (math.nan, 0.1, "gamma must be finite"),
+                                                 (0.5, -0.1, "tau must be a finite number ≥ 0")])
+    def test_gamma_and_tau_refused_naming_them(self, gamma, tau, match):
+        with pytest.raises(ValueError, match=match):
+            discounted_cost(self._rollout(), gamma, tau)
+
+
 class TestCLI:
     @pytest.fixture
     def policy_file(self, tmp_path):

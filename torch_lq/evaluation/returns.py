@@ -37,15 +37,18 @@ def discounted_cost(rollout: TensorDictBase, gamma: float, tau: float, *,
     Args:
         rollout: a TensorDict [*bs, T] as returned by ``env.rollout`` or a collector, holding
             ``("next", "reward")`` [*bs, T, 1] and, when ``tau > 0``, ``log_prob_key`` [*bs, T].
-        gamma: discount factor; t counts from 0 at the rollout's first step.
-        tau: entropy temperature (0 ignores the log-probabilities).
+        gamma: discount factor in (0, 1] (a finite rollout's sum is defined at γ = 1); t counts
+            from 0 at the rollout's first step.
+        tau: entropy temperature ≥ 0 (0 ignores the log-probabilities).
         log_prob_key: key of log π(u_t|x_t).
 
     Returns:
         A tensor [*bs]; +inf for a trajectory whose reward is −inf (a diverged one, see LQEnv).
     """
+    gamma = V.check_number("gamma", gamma, low=0.0, high=1.0, low_open=True)
+    tau = V.check_number("tau", tau, low=0.0)
     if rollout.ndim < 1:
-        raise ValueError("rollout must have a time dimension (its last batch dim), got batch_size=()")
+        raise V.InvalidValueError("rollout must have a time dimension (its last batch dim), got batch_size=()")
     reward = rollout.get(("next", "reward"), None)
     if reward is None:
         raise KeyError("the key ('next', 'reward') was not found in the rollout; pass the output of env.rollout")
