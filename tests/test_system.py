@@ -171,10 +171,14 @@ class TestValidation:
             LQSystem(**_valid(B=np.eye(2), D=None, R=np.diag([1.0, 1e-20])))
         LQSystem(**_valid(B=np.eye(2), D=None, R=np.diag([1e6, 1.0])))
 
-    @pytest.mark.parametrize("gamma", [0.0, 1.0, -0.5, 1.5])
-    def test_gamma_outside_open_interval(self, gamma):
-        with pytest.raises(ValueError, match=r"gamma must lie in the open interval \(0, 1\)"):
+    @pytest.mark.parametrize("gamma", [0.0, -0.5, 1.5])
+    def test_gamma_outside_interval(self, gamma):
+        with pytest.raises(ValueError, match=r"gamma must lie in the interval \(0, 1\]"):
             LQSystem(**_valid(gamma=gamma))
+
+    def test_gamma_one_with_entropy_refused(self):      # γ = 1 itself: tests/test_classic.py
+        with pytest.raises(ValueError, match="gamma = 1 .*needs tau = 0"):
+            LQSystem(**_valid(gamma=1.0, tau=0.1))
 
     def test_tau_negative(self):
         with pytest.raises(ValueError, match="tau must be a finite number ≥ 0"):

@@ -54,6 +54,25 @@ def _write_atomic(path: Path, text: str) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def _check_discount(gamma: Any, tau: Any, W: torch.Tensor | None) -> tuple[float, float]:
+    """(γ, τ) with γ ∈ (0, 1], τ ≥ 0; γ = 1 only where the undiscounted cost can be finite: τ = 0
+    and W = 0 (docs/theory.md §11)."""
+    gamma = V.check_number("gamma", gamma)
+    if not 0.0 < gamma <= 1.0:
+        raise V.InvalidValueError(f"gamma must lie in the interval (0, 1] (1 only with tau = 0 and W = 0), "
+                                  f"got {gamma!r}")
+    tau = V.check_number("tau", tau, low=0.0)
+    if gamma == 1.0 and tau > 0:
+        raise V.InvalidValueError(f"gamma = 1 (undiscounted) needs tau = 0, got tau = {tau!r}: the entropy term "
+                                  "tau·log pi(u|x) of a stochastic policy is paid at every step, so the "
+                                  "undiscounted cost is infinite; use gamma < 1 or tau = 0")
+    if gamma == 1.0 and W is not None and bool((W != 0).any()):
+        raise V.InvalidValueError("gamma = 1 (undiscounted) needs no additive noise (W None or 0), got W ≠ 0: the "
+                                  "noise W keeps the state from decaying, so the undiscounted cost is infinite; "
+                                  "use gamma < 1 or drop W")
+    return gamma, tau
+
+
 class LQSystem:
     """A discounted, entropy-regularised LQ problem with multiplicative noise (docs/theory.md §1).
 
@@ -62,7 +81,8 @@ class LQSystem:
         B: input matrix, m×n (n ≥ 1).
         Q: state cost, m×m, symmetric ⪰ 0.
         R: input cost, n×n, symmetric ≻ 0.
-        gamma: discount factor in (0, 1).
+        gamma: discount factor in (0, 1], or 1 (undiscounted) only with tau = 0 and no additive
+            noise (W None or 0): otherwise the undiscounted cost is infinite (docs/theory.md §11).
         tau: entropy temperature ≥ 0.
         C: state-multiplicative noise matrices, p×m×m (p may be 0; None means p = 0).
         D: input-multiplicative noise matrices, q×m×n (q may be 0; None means q = 0).
@@ -120,7 +140,7 @@ class LQSystem:
         self.A, self.B, self.C, self.D = A, B, C, D
         self.Q, self.R, self.X0 = (Q + Q.mT) / 2, (R + R.mT) / 2, (X0 + X0.mT) / 2
         self.W = None if W is None else (W + W.mT) / 2
-        self.gamma, self.tau = V.check_gamma(gamma), V.check_number("tau", tau, low=0.0)
+        self.gamma, self.tau = _check_discount(gamma, tau, self.W)
 
     # ------------------------------------------------------------------ shape and device
     @property
@@ -192,6 +212,56 @@ class LQSystem:
         D = [[0.05, 0.13, 0.12], [0.13, 0.07, 0.10], [0.12, 0.10, 0.03]]
         return cls.from_paper_form(A=0.7, B=[0.1, 0.2, 0.3], C=0.03, D=D, Q=0.5, R=torch.eye(3),
                                    gamma=0.5, tau=0.1, X0=1.0, dtype=dtype)
+
+    @classmethod
+    def from_gravell(cls, A, B, Q, R, *, a=None, Aa=None, b=None, Bb=None, S0=None, gamma: float = 1.0,
+                     dtype: torch.dtype = torch.float64) -> "LQSystem":
+        """The multiplicative-noise LQR of Gravell, Esfahani & Summers (code: TSummersLab/polgrad-multinoise).
+
+        Their model is x_{t+1} = (A + Σ_i δ_{t,i} Aa_i) x_t + (B + Σ_j γ_{t,j} Bb_j) u_t with independent
+        scalar multipliers δ_{t,i} ~ N(0, a_i), γ_{t,j} ~ N(0, b_j), cost E Σ_t (xᵀQx + uᵀRu), no entropy
+        and no additive noise, x₀ with E[x₀x₀ᵀ] = S0 (docs/theory.md §11).  With unit-variance noises
+        that is C_i = √a_i·Aa_i and D_j = √b_j·Bb_j, τ = 0, W = None, X0 = S0 and (by default) γ = 1.
+
+        Args:
+            A, B, Q, R: as theirs (their n is our state dimension m, their m our input dimension n).
+            a, Aa: the variances a_i ≥ 0 [p] and the direction matrices in their array layout
+                [state, state, p] (``Aa[:, :, i]`` is the i-th matrix, as in their code); None: p = 0.
+            b, Bb: the variances b_j ≥ 0 [q] and the matrices [state, input, q]; None: q = 0.
+            S0: E[x₀x₀ᵀ] (default I).
+            gamma: discount (default 1, their undiscounted cost).
+
+        Gain convention: their policy is u = +K x, ours u = −K x, so a gain of theirs is
+        ``LQSystem.gravell_gain(K)`` = −K here, and their gradient of the cost is minus ours.
+
+        Raises:
+            ValueError: a variance list whose length differs from its stack of matrices, a
+                negative variance, or any check of :class:`LQSystem`.
+        """
+        C = cls._gravell_noise("a", a, "Aa", Aa, dtype)
+        D = cls._gravell_noise("b", b, "Bb", Bb, dtype)
+        return cls(A=A, B=B, Q=Q, R=R, gamma=gamma, tau=0.0, C=C, D=D, X0=S0, dtype=dtype)
+
+    @staticmethod
+    def _gravell_noise(var_name: str, variances, mat_name: str, matrices, dtype: torch.dtype):
+        """√(variance_i)·matrix_i stacked as [k, rows, cols] from the peer's [rows, cols, k] layout (None: k = 0)."""
+        if matrices is None and variances is None:
+            return None
+        if matrices is None or variances is None:
+            raise V.InvalidValueError(f"give both {var_name} and {mat_name}, or neither")
+        var = V.real_tensor(var_name, variances, dtype=dtype).reshape(-1)
+        mats = V.real_tensor(mat_name, matrices, dtype=dtype)
+        if mats.ndim != 3 or mats.shape[2] != var.shape[0]:
+            raise V.InvalidValueError(f"{mat_name} must have shape [rows, cols, k] with k = len({var_name}) = "
+                                      f"{var.shape[0]} (its [:, :, i] is the i-th matrix), got {tuple(mats.shape)}")
+        if bool((var < 0).any()):
+            raise V.InvalidValueError(f"{var_name} holds variances and must be ≥ 0, got {var.tolist()}")
+        return var.sqrt().view(-1, 1, 1) * mats.permute(2, 0, 1)
+
+    @staticmethod
+    def gravell_gain(K) -> torch.Tensor:
+        """−K: a gain of the u = +Kx convention (Gravell et al., Fazel et al.) in ours, u = −Kx, or back."""
+        return -(K if isinstance(K, torch.Tensor) else torch.as_tensor(K, dtype=torch.float64))
 
     @classmethod
     def random(cls, state_dim: int, action_dim: int, *, generator: torch.Generator, state_noise: int = 1,
