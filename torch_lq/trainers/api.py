@@ -65,8 +65,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+from torch_lq._validation import check_seed
 from torch_lq.system import LQSystem
-from torch_lq.trainers.common import TrainResult, check_seed, judge_admissible
+from torch_lq.trainers.common import TrainResult, judge_admissible
 from torch_lq.trainers.recorder import Recorder, interrupt_handlers
 
 __all__ = ["Algorithm", "ALGORITHMS", "register_algorithm", "train", "prepare", "Run", "COMMON_ARGUMENTS"]
@@ -162,7 +163,7 @@ def prepare(system: LQSystem, algo: str, *, seed: int = 0, budget: int | None = 
     entry = _algorithm(algo)
     if not isinstance(system, LQSystem):
         raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
-    check_seed(seed)
+    check_seed("seed", seed)
     options = _check_options(entry, options)
     if budget is not None:
         if not entry.takes_budget:

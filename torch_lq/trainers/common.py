@@ -5,7 +5,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from torch_lq import exact
+from torch_lq import _validation, exact
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
@@ -81,12 +81,9 @@ def judge_admissible(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor) -> 
 
 
 def check_seed(seed, name: str = "seed") -> int:
-    """A seed: an integer in [0, 2**63) (None, floats and bools refused, naming the parameter)."""
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise TypeError(f"{name} must be an integer in [0, 2**63), got {seed!r} ({type(seed).__name__})")
-    if not 0 <= seed < 2 ** 63:
-        raise ValueError(f"{name} must be an integer in [0, 2**63), got {seed}")
-    return seed
+    """A seed: an integer in [0, 2**63) (None, floats and bools refused, naming the parameter);
+    :func:`torch_lq._validation.check_seed` with this module's argument order, kept for its callers."""
+    return _validation.check_seed(name, seed)
 
 
 def compare_settings(saved, current, *, what: str, where: str = "") -> None:

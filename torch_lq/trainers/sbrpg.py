@@ -70,14 +70,15 @@ import torch
 import tqdm
 
 from torch_lq import exact
+from torch_lq._validation import check_seed
 from torch_lq.collectors.perturbed import PerturbedRolloutCollector, crn_blocks, rollout_statistics
 from torch_lq.envs import LQEnv
 from torch_lq.errors import DivergedRolloutError, NonPositiveDefiniteError
 from torch_lq.objectives.sbrpg import SBRPGLoss
 from torch_lq.optim import PolicyOptimizer
 from torch_lq.system import LQSystem
-from torch_lq.trainers.common import (TrainResult, check_seed, compare_settings, initial_policy, judge_admissible,
-                                      log_metrics, progress_row)
+from torch_lq.trainers.common import (TrainResult, compare_settings, initial_policy, judge_admissible, log_metrics,
+                                      progress_row)
 
 __all__ = ["SBRPGTrainer", "train_sbrpg", "check_sbrpg", "DEFAULT_BUDGET", "default_horizon", "STEP_RULES", "DEFAULTS", "PAPER_SETTINGS",
            "HORIZON_TOLERANCE"]
@@ -177,7 +178,7 @@ class SBRPGTrainer:
         self.max_increase = _check_number("max_increase", max_increase)
         self.max_retries = _check_int("max_retries", max_retries, low=0)
         self.divergence_factor = _check_number("divergence_factor", divergence_factor, allow_zero=False)
-        check_seed(seed)
+        check_seed("seed", seed)
         probe = max(1, self.rollouts // 4) if probe_rollouts is None else _check_int("probe_rollouts", probe_rollouts,
                                                                                      low=0)
         self.system = system
