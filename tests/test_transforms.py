@@ -130,10 +130,10 @@ class TestRandStep:
 class TestBatchedEnvs:
     @pytest.mark.parametrize("cls", [SerialEnv, ParallelEnv])
     def test_transformed_batched_env_matches_the_raw_one(self, paper_system, cls):
-        """SerialEnv / ParallelEnv (2 workers) under ObservationNorm: the rewards of the raw batched env."""
+        """SerialEnv / ParallelEnv (2 workers) under ObservationNorm: the rewards of the raw SerialEnv."""
         factory = functools.partial(_make_env, paper_system, 2, 3)
         actions = _actions((2, 2), steps=4)
-        envs = [cls(2, factory), cls(2, factory)]
+        envs = [cls(2, factory), SerialEnv(2, factory)]           # the raw reference in-process: 2 workers in all
         try:
             transformed = TransformedEnv(envs[0], ObservationNorm(loc=1.0, scale=2.0, in_keys=["observation"]))
             transformed.set_seed(5)
