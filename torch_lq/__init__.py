@@ -16,6 +16,7 @@ __version__ = "0.1.0"
 #: public name -> the module that defines it
 _LAZY = {
     "GaussianLinearPolicy": "torch_lq.modules",
+    "LinearPolicy": "torch_lq.modules",
     "LQEnv": "torch_lq.envs",
     "discounted_cost": "torch_lq.evaluation.returns",
     "monte_carlo_cost": "torch_lq.evaluation.returns",
@@ -28,6 +29,7 @@ _LAZY = {
     "train_rpg": "torch_lq.trainers",
     "train_ipo": "torch_lq.trainers",
     "train_sbrpg": "torch_lq.trainers",
+    "train_zeroth_order": "torch_lq.trainers",
     "SBRPGTrainer": "torch_lq.trainers",
     "TrainResult": "torch_lq.trainers",
     "PerturbedRolloutCollector": "torch_lq.collectors",

@@ -3,5 +3,6 @@ from torch_lq.objectives.ipo import IPOLoss
 from torch_lq.objectives.common import ModelBasedLoss
 from torch_lq.objectives.rpg import RPGLoss
 from torch_lq.objectives.sbrpg import SBRPGLoss
+from torch_lq.objectives.zeroth_order import ZerothOrderEstimate, two_point_gradient
 
-__all__ = ["ModelBasedLoss", "RPGLoss", "IPOLoss", "SBRPGLoss"]
+__all__ = ["ModelBasedLoss", "RPGLoss", "IPOLoss", "SBRPGLoss", "ZerothOrderEstimate", "two_point_gradient"]

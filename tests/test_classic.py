@@ -1,0 +1,355 @@
+"""The classic settings (docs/theory.md §11): undiscounted (γ = 1), deterministic (Σ = 0), finite horizon.
+
+Checked three ways: the closed forms at γ = 1 against the finite-horizon limit T → ∞, against
+autograd and central differences, and against an independent numpy linear solve in the peer's own
+conventions (u = +Kx); Monte Carlo through LQEnv with LinearPolicy and through DeterministicRollouts
+against the exact T-step cost (5 standard errors); the Riccati optimum at τ = 0, γ = 1 against
+scipy's solve_discrete_are (DAREX cases); the zeroth-order trainer on the peer's 2-state case.
+The peer case files are the project's copies in benchmarks/data (recorded from
+TSummersLab/polgrad-multinoise; its code is not installed).
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+import torch
+
+from torch_lq import exact
+from torch_lq.collectors.deterministic import DeterministicRollouts
+from torch_lq.envs import LQEnv
+from torch_lq.errors import DivergedRolloutError
+from torch_lq.modules import LinearPolicy
+from torch_lq.objectives.zeroth_order import block_size, two_point_gradient
+from torch_lq.system import LQSystem
+from torch_lq.trainers.zeroth_order import train_zeroth_order
+
+DATA = Path(__file__).resolve().parent.parent / "benchmarks" / "data"
+
+
+def _case(name: str) -> dict:
+    return json.loads((DATA / f"polgrad_multinoise_{name}.json").read_text())
+
+
+def _gravell(case: dict, **kw) -> LQSystem:
+    return LQSystem.from_gravell(case["A"], case["B"], case["Q"], case["R"], a=case["a"], Aa=case["Aa"], b=case["b"],
+                                 Bb=case["Bb"], S0=case["S0"], **kw)
+
+
+def _zero_sigma(system: LQSystem) -> torch.Tensor:
+    return torch.zeros(system.action_dim, system.action_dim, dtype=system.dtype)
+
+
+def _t(x) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x, dtype=np.float64))
+
+
+@pytest.fixture(scope="module")
+def network():
+    return _case("network")
+
+
+@pytest.fixture(scope="module")
+def two_state():
+    return _case("2state")
+
+
+def _peer_reference(case: dict) -> tuple[float, np.ndarray]:
+    """Cost tr(P S0) and ∇_{K_peer} of the peer's model by dense Kronecker solves in numpy, written in the
+    peer's conventions (u = +Kx, variances a, b and [rows, cols, k] direction arrays) — independent of torch_lq."""
+    A, B, Q, R, S0 = (np.asarray(case[k], dtype=float) for k in ("A", "B", "Q", "R", "S0"))
+    K = np.asarray(case["K"], dtype=float)
+    Aa, Bb = np.asarray(case["Aa"], dtype=float), np.asarray(case["Bb"], dtype=float)
+    a, b = np.asarray(case["a"], dtype=float), np.asarray(case["b"], dtype=float)
+    n = A.shape[0]
+    Acl = A + B @ K
+    op = np.kron(Acl, Acl) + sum(a[i] * np.kron(Aa[:, :, i], Aa[:, :, i]) for i in range(a.size)) \
+        + sum(b[j] * np.kron(Bb[:, :, j] @ K, Bb[:, :, j] @ K) for j in range(b.size))
+    eye = np.eye(n * n)
+    P = np.linalg.solve(eye - op.T, (Q + K.T @ R @ K).reshape(-1)).reshape(n, n)     # P = Q_K + L*(P)
+    S = np.linalg.solve(eye - op, S0.reshape(-1)).reshape(n, n)                      # S = S0 + L(S)
+    M = R + B.T @ P @ B + sum(b[j] * Bb[:, :, j].T @ P @ Bb[:, :, j] for j in range(b.size))
+    return float(np.trace(P @ S0)), 2 * (M @ K + B.T @ P @ A) @ S
+
+
+# ---------------------------------------------------------------------------------------------
+class TestRefusals:
+    def test_gamma_one_with_entropy(self):
+        with pytest.raises(ValueError, match=r"gamma = 1 \(undiscounted\) needs tau = 0.*infinite"):
+            LQSystem(A=[[0.5]], B=[[1.0]], Q=[[1.0]], R=[[1.0]], gamma=1.0, tau=0.1)
+
+    def test_gamma_one_with_additive_noise(self):
+        with pytest.raises(ValueError, match=r"needs no additive noise.*infinite"):
+            LQSystem(A=[[0.5]], B=[[1.0]], Q=[[1.0]], R=[[1.0]], gamma=1.0, W=[[0.1]])
+
+    def test_gamma_one_with_zero_W_is_fine(self):
+        system = LQSystem(A=[[0.5]], B=[[1.0]], Q=[[1.0]], R=[[1.0]], gamma=1.0, W=[[0.0]])
+        assert float(exact.cost(system, [[0.0]], [[0.0]])) == pytest.approx(1 / (1 - 0.25), rel=1e-14)
+
+    @pytest.mark.parametrize("gamma", [0.9, 1.0])
+    def test_zero_sigma_with_entropy(self, gamma):
+        system = LQSystem(A=[[0.5]], B=[[1.0]], Q=[[1.0]], R=[[1.0]], gamma=0.9, tau=0.1)
+        with pytest.raises(ValueError, match="Sigma must be positive definite when tau > 0"):
+            exact.cost(system, [[0.0]], [[0.0]])
+        with pytest.raises(ValueError, match="needs tau = 0"):
+            train_zeroth_order(system, budget=10_000, horizon=10)
+
+    def test_gamma_one_stochastic_policy(self, two_state):
+        system = _gravell(two_state)
+        K = torch.zeros(1, 2, dtype=torch.float64)
+        for fn in (exact.cost, exact.gradient_K, exact.evaluate_policy, exact.state_covariance):
+            with pytest.raises(ValueError, match="Sigma must be 0 .* when gamma = 1"):
+                fn(system, K, 0.1 * torch.eye(1, dtype=torch.float64))
+        with pytest.raises(ValueError, match="gradient_Sigma is undefined at gamma = 1"):
+            exact.gradient_Sigma(system, K, _zero_sigma(system))
+        # a finite horizon has a finite cost for any Σ
+        assert math.isfinite(float(exact.cost(system, K, 0.1 * torch.eye(1, dtype=torch.float64), horizon=5)))
+
+    def test_gravell_arguments(self, two_state):
+        c = two_state
+        with pytest.raises(ValueError, match="give both a and Aa"):
+            LQSystem.from_gravell(c["A"], c["B"], c["Q"], c["R"], a=c["a"])
+        with pytest.raises(ValueError, match=r"Aa must have shape \[rows, cols, k\] with k = len\(a\) = 2"):
+            LQSystem.from_gravell(c["A"], c["B"], c["Q"], c["R"], a=[0.1, 0.2], Aa=c["Aa"])
+        with pytest.raises(ValueError, match="a holds variances and must be ≥ 0"):
+            LQSystem.from_gravell(c["A"], c["B"], c["Q"], c["R"], a=[-0.1], Aa=c["Aa"])
+
+
+# ---------------------------------------------------------------------------------------------
+class TestGravellConversion:
+    def test_layout_and_scaling(self, network):
+        system = _gravell(network)
+        assert system.gamma == 1.0 and system.tau == 0.0 and system.W is None
+        for i, ai in enumerate(network["a"]):
+            assert torch.allclose(system.C[i], math.sqrt(ai) * _t(network["Aa_list"][i]), rtol=0, atol=1e-15)
+        for j, bj in enumerate(network["b"]):
+            assert torch.allclose(system.D[j], math.sqrt(bj) * _t(network["Bb_list"][j]), rtol=0, atol=1e-15)
+        assert float(exact.spectral_radius(system, torch.zeros(4, 4, dtype=torch.float64))) == \
+            pytest.approx(network["ms_spectral_radius"], rel=1e-12)
+
+    def test_gain_convention(self):
+        K = torch.tensor([[0.3, -0.2]], dtype=torch.float64)
+        assert torch.equal(LQSystem.gravell_gain(K), -K)
+        assert LQSystem.gravell_gain([[0.3, -0.2]]).dtype == torch.float64
+
+
+# ---------------------------------------------------------------------------------------------
+class TestNetworkCase:
+    """The peer's 4-node network example at its K = 0 (γ = 1, τ = 0, Σ = 0)."""
+
+    def test_cost_against_recorded_reference(self, network):
+        system = _gravell(network)
+        K = LQSystem.gravell_gain(network["K"])
+        f = float(exact.cost(system, K, _zero_sigma(system)))
+        assert f == pytest.approx(network["ref_exact_cost_linsolve"], rel=1e-8)
+
+    def test_cost_and_gradient_against_independent_solve(self, network):
+        system = _gravell(network)
+        K = LQSystem.gravell_gain(network["K"])
+        f_ref, grad_peer = _peer_reference(network)
+        ev = exact.evaluate_policy(system, K, _zero_sigma(system))
+        assert float(ev.cost) == pytest.approx(f_ref, rel=1e-8)
+        ours = -ev.grad_K.numpy()                                   # ∇_{K_peer} = −∇_{K_ours}
+        assert np.abs(ours - grad_peer).max() <= 1e-6 * np.abs(grad_peer).max()
+        recorded = np.asarray(network["ref_exact_grad_linsolve"])
+        assert np.abs(ours - recorded).max() <= 1e-6 * np.abs(recorded).max()
+
+    def test_truncated_cost_and_gradient_against_recorded(self, network):
+        system = _gravell(network)
+        K, nt = LQSystem.gravell_gain(network["K"]), network["nt"]
+        zero = _zero_sigma(system)
+        assert float(exact.cost(system, K, zero, horizon=nt)) == pytest.approx(network["ref_truncated_cost_nt"], rel=1e-10)
+        recorded = np.asarray(network["ref_truncated_grad_nt"])
+        ours = -exact.gradient_K(system, K, zero, horizon=nt).numpy()
+        assert np.abs(ours - recorded).max() <= 1e-6 * np.abs(recorded).max()
+
+
+# ---------------------------------------------------------------------------------------------
+def _gamma_one_systems():
+    g = torch.Generator().manual_seed(3)
+    rnd = LQSystem.random(3, 2, generator=g, additive=False, tau=0.0, gamma=0.9, target_radius=0.8)
+    return [("2state", _gravell(_case("2state"))), ("random", rnd.replace(gamma=1.0)),
+            ("network", _gravell(_case("network")))]
+
+
+@pytest.mark.parametrize("name,system", _gamma_one_systems(), ids=lambda x: x if isinstance(x, str) else "")
+class TestUndiscountedClosedForms:
+    def _gain(self, system):
+        K = exact.solve_riccati(system).K
+        return 0.5 * K                                  # admissible, and away from the optimum (∇f ≠ 0)
+
+    def test_finite_horizon_limit(self, name, system):
+        K, zero = self._gain(system), _zero_sigma(system)
+        rho = float(exact.spectral_radius(system, K))
+        T = int(math.ceil(math.log(1e-15) / math.log(rho)))          # ρ^T ≤ 1e-15
+        f, g = exact.cost(system, K, zero), exact.gradient_K(system, K, zero)
+        assert float(exact.cost(system, K, zero, horizon=T)) == pytest.approx(float(f), rel=1e-11)
+        assert float((exact.gradient_K(system, K, zero, horizon=T) - g).norm() / g.norm()) < 1e-10
+        P_T = exact.truncated_value_matrices(system, K, T + 1)[-1]
+        assert float((P_T - exact.value_matrix(system, K)).norm() / P_T.norm()) < 1e-11
+        S_T = exact.truncated_state_covariance(system, K, zero, T)
+        assert float((S_T - exact.state_covariance(system, K, zero)).norm() / S_T.norm()) < 1e-11
+        # the horizon is an upper limit that matters: far from the limit at T = 1
+        assert float(exact.cost(system, K, zero, horizon=1)) < 0.99 * float(f)
+
+    def test_gradient_against_autograd_and_differences(self, name, system):
+        K, zero = self._gain(system), _zero_sigma(system)
+        g = exact.gradient_K(system, K, zero)
+        Kr = K.clone().requires_grad_()
+        (g_auto,) = torch.autograd.grad(exact.cost(system, Kr, zero), Kr)
+        assert float((g_auto - g).norm() / g.norm()) < 1e-9
+        h, fd = 1e-6, torch.empty_like(K)
+        for idx in np.ndindex(*K.shape):
+            E = torch.zeros_like(K)
+            E[idx] = h
+            fd[idx] = (exact.cost(system, K + E, zero) - exact.cost(system, K - E, zero)) / (2 * h)
+        assert float((fd - g).norm() / g.norm()) < 1e-6
+
+    def test_evaluate_policy_and_natural_gradients(self, name, system):
+        K, zero = self._gain(system), _zero_sigma(system)
+        ev = exact.evaluate_policy(system, K, zero)
+        assert float(ev.cost) == pytest.approx(float(exact.cost(system, K, zero)), rel=1e-13)
+        assert float(ev.cost) == pytest.approx(float(torch.trace(ev.P @ system.X0)), rel=1e-13)   # classic tr(P_K X0)
+        nat_K, nat_Sigma = exact.natural_gradients(system, K, zero)
+        assert torch.allclose(nat_K, 2 * ev.E) and torch.equal(nat_Sigma, zero)
+        assert bool(torch.isinf(ev.grad_Sigma[ev.M != 0]).all())           # f = +inf for every Σ ≠ 0
+
+
+class TestFiniteHorizonGradients:
+    """∇ of the T-step cost against autograd through the moment recursion (γ < 1, τ > 0, W ≠ 0 too)."""
+
+    @pytest.mark.parametrize("gamma,tau,additive", [(0.9, 0.1, True), (1.0, 0.0, False), (0.5, 0.0, True)])
+    def test_against_autograd(self, gamma, tau, additive):
+        g = torch.Generator().manual_seed(5)
+        system = LQSystem.random(3, 2, generator=g, additive=additive, tau=tau, gamma=0.9).replace(gamma=gamma)
+        K = (0.3 * torch.randn(2, 3, generator=g, dtype=torch.float64)).requires_grad_()
+        Sigma = (0.2 * torch.eye(2, dtype=torch.float64) + 0.05).requires_grad_()
+        f = exact.cost(system, K, Sigma, horizon=17)
+        gK_auto, gS_auto = torch.autograd.grad(f, (K, Sigma))
+        gK = exact.gradient_K(system, K.detach(), Sigma.detach(), horizon=17)
+        gS = exact.gradient_Sigma(system, K.detach(), Sigma.detach(), horizon=17)
+        assert float((gK - gK_auto).norm() / gK_auto.norm()) < 1e-12
+        assert float((gS - (gS_auto + gS_auto.mT) / 2).norm() / gS.norm()) < 1e-12
+
+    def test_discounted_limit(self):
+        g = torch.Generator().manual_seed(6)
+        system = LQSystem.random(2, 2, generator=g, tau=0.2, gamma=0.6)
+        K, Sigma = torch.zeros(2, 2, dtype=torch.float64), 0.3 * torch.eye(2, dtype=torch.float64)
+        ev = exact.evaluate_policy(system, K, Sigma)
+        assert torch.allclose(exact.gradient_K(system, K, Sigma, horizon=400), ev.grad_K, rtol=1e-12, atol=0)
+        assert torch.allclose(exact.gradient_Sigma(system, K, Sigma, horizon=400), ev.grad_Sigma, rtol=1e-12, atol=0)
+
+
+# ---------------------------------------------------------------------------------------------
+class TestMonteCarlo:
+    """Deterministic-policy rollouts against the exact T-step cost (5 standard errors)."""
+
+    def test_lqenv_with_linear_policy(self, two_state):
+        system = _gravell(two_state)
+        K, T, N = exact.solve_riccati(system).K, 40, 20_000
+        env = LQEnv(system, batch_size=(N,), seed=11)
+        with torch.no_grad():
+            td = env.rollout(T, LinearPolicy(K=K), break_when_any_done=False)
+        costs = -td["next", "reward"].squeeze(-1).sum(-1)
+        exact_T = float(exact.cost(system, K, _zero_sigma(system), horizon=T))
+        se = float(costs.std() / math.sqrt(N))
+        assert abs(float(costs.mean()) - exact_T) < 5 * se
+        assert torch.equal(td["action"], td["loc"])
+
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+    def test_deterministic_rollouts_per_rollout_gains(self, network, dtype):
+        system = _gravell(network)
+        g = torch.Generator().manual_seed(12)
+        gains = torch.stack([torch.zeros(4, 4, dtype=torch.float64), exact.solve_riccati(system).K])
+        T, N = 30, 20_000
+        out = DeterministicRollouts(system, dtype=dtype).run(gains.repeat_interleave(N, 0), horizon=T, generator=g)
+        for k in range(2):
+            c = out["cost"][k * N:(k + 1) * N].double()
+            exact_T = float(exact.cost(system, gains[k], _zero_sigma(system), horizon=T))
+            assert abs(float(c.mean()) - exact_T) < 5 * float(c.std() / math.sqrt(N))
+
+    def test_common_random_numbers_and_state_moment(self, two_state):
+        system = _gravell(two_state)
+        r = DeterministicRollouts(system)
+        K = torch.zeros(1, 2, dtype=torch.float64)
+        out = r.run(K.expand(8, 1, 2), horizon=25, generator=torch.Generator().manual_seed(0), common_random_numbers=2,
+                    state_moment=True)
+        assert torch.equal(out["cost"][:4], out["cost"][4:]) and not torch.equal(out["cost"][:2], out["cost"][2:4])
+        big = r.run(K.expand(40_000, 1, 2), horizon=25, generator=torch.Generator().manual_seed(1), state_moment=True)
+        S_T = exact.truncated_state_covariance(system, K, _zero_sigma(system), 25)
+        assert float((big["state_moment"] - S_T).norm() / S_T.norm()) < 0.03
+        assert r.run(K.expand(2, 1, 2), horizon=5, generator=torch.Generator(), initial_state=torch.zeros(2, 2))[
+            "cost"].abs().max() == 0
+
+
+# ---------------------------------------------------------------------------------------------
+class TestZerothOrder:
+    def test_estimate_within_standard_errors(self, two_state):
+        system = _gravell(two_state)
+        K, T = 0.5 * exact.solve_riccati(system).K, 60
+        target = exact.gradient_K(system, K, _zero_sigma(system), horizon=T)
+        r = DeterministicRollouts(system)
+        for init in ("quadrature", "gaussian"):
+            est = two_point_gradient(r, K, samples=8192, horizon=T, radius=1e-3,
+                                     generator=torch.Generator().manual_seed(2), initial_state=init)
+            assert bool(((est.grad - target).abs() <= 5 * est.stderr).all()), (init, est.grad, target, est.stderr)
+            assert est.rollouts <= 8192 and est.env_steps == est.rollouts * T
+
+    def test_divergence_and_arguments(self, two_state):
+        system = _gravell(two_state)
+        r = DeterministicRollouts(system)
+        with pytest.raises(DivergedRolloutError, match="not stabilising"):
+            two_point_gradient(r, torch.tensor([[-30.0, 0.0]], dtype=torch.float64), samples=64, horizon=400,
+                               radius=1e-3, generator=torch.Generator())
+        with pytest.raises(ValueError, match=f"samples must be an integer ≥ {2 * block_size(2, 1)}"):
+            two_point_gradient(r, torch.zeros(1, 2), samples=8, horizon=5, radius=1e-3, generator=torch.Generator())
+
+    def test_trainer_converges_on_the_two_state_case(self, two_state):
+        """SB-RPG's natural K-step with K perturbations only, from the peer's K = 0."""
+        system = _gravell(two_state)
+        result = train_zeroth_order(system, budget=2_000_000, horizon=200, samples=512, lr=0.1, seed=0)
+        assert result.admissible and result.stopped is None
+        assert result.history[0]["rel_error"] > 1.0
+        assert result.relative_error < 1e-3
+        assert result.env_steps <= 2_000_000 and torch.equal(result.Sigma, _zero_sigma(system))
+
+
+# ---------------------------------------------------------------------------------------------
+def _load_darex():
+    path = Path(__file__).parent / "data" / "darex_cases.py"
+    spec = importlib.util.spec_from_file_location("torch_lq_tests_darex_cases_classic", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+DAREX = _load_darex()
+
+
+class TestUndiscountedRiccati:
+    """Riccati / IPO (policy iteration) at τ = 0, γ = 1 on the DAREX cases as posed (no discount embedding)."""
+
+    @pytest.mark.parametrize("case,method", [(c, m) for c in DAREX.CASES if c.expect == "solve" for m in c.methods],
+                             ids=lambda x: x if isinstance(x, str) else x.name)
+    def test_against_scipy(self, case, method):
+        system = LQSystem(A=case.a, B=case.b, Q=case.q, R=case.r, gamma=1.0)
+        ref = sla.solve_discrete_are(case.a, case.b, case.q, case.r)
+        sol = exact.solve_riccati(system, method=method)
+        assert np.abs(sol.P.numpy() - ref).max() <= case.rtol * np.abs(ref).max()
+        assert torch.equal(sol.Sigma, torch.zeros_like(sol.Sigma))                  # τ = 0 ⇒ Σ* = 0
+        assert sol.cost == pytest.approx(float(torch.trace(sol.P)), rel=1e-14)      # f* = tr(P* X0), X0 = I
+        assert float(exact.spectral_radius(system, sol.K)) < 1
+
+    def test_noisy_optimum_is_stationary(self, network):
+        system = _gravell(network)
+        sol = exact.solve_riccati(system, method="policy_iteration")
+        g = exact.gradient_K(system, sol.K, _zero_sigma(system))
+        assert float(g.norm()) < 1e-9 * float(exact.gradient_K(system, 0 * sol.K, _zero_sigma(system)).norm())
+        assert sol.cost == pytest.approx(float(exact.cost(system, sol.K, _zero_sigma(system))), rel=1e-12)
