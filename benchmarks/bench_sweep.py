@@ -1,6 +1,6 @@
 """Throughput of the sweep executors on 16 short cells, 1 worker against 2 (issue 13's benchmark).
 
-The grid: the paper's system, sbrpg, 16 seeds, one budget (``--budget``, default 300 000 steps:
+The grid: the paper's system, sbrpg, 16 seeds, one budget (``--budget``, default 1 200 000 steps:
 about 2 s a cell on one core).  In each of ``--repeats`` rounds, taking turns so that a shared
 machine's load falls on all alike:
 
@@ -13,11 +13,12 @@ machine's load falls on all alike:
 Prints a markdown table with the best wall of the rounds, the throughput (cells/s), the speed-up of
 2 workers over 1, and each executor's overhead per cell with 1 worker: (sweep wall − the cells'
 own ``wall_s`` summed)/16, the time a cell costs beyond its training (start-up, scheduling,
-transfer, writing the row).  Targets: 2 workers ≥ 1.7× the throughput of 1 for cells of ≥ 2 s;
+transfer, writing the row), and the cells' own mean ``wall_s`` (it grows with 2 workers when
+the second core is not free).  Targets: 2 workers ≥ 1.7× the throughput of 1 for cells of ≥ 2 s;
 Ray overhead ≤ 0.2 s per cell.  On a shared 2-core machine the second core is often busy with
 other work, and then no executor reaches 2×: the ``serial`` row shows how loaded it was.
 
-Usage: ``python benchmarks/bench_sweep.py [--budget 300000] [--cells 16] [--repeats 2]``
+Usage: ``python benchmarks/bench_sweep.py [--budget 1200000] [--cells 16] [--repeats 2]``
 """
 from __future__ import annotations
 
@@ -53,7 +54,7 @@ def timed_sweep(grid, directory: Path, **kwargs) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--budget", type=int, default=300_000, help="environment steps per cell")
+    parser.add_argument("--budget", type=int, default=1_200_000, help="environment steps per cell")
     parser.add_argument("--cells", type=int, default=16)
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args()
@@ -82,14 +83,15 @@ def main() -> None:
     serial = best["serial"][0]
     print(f"{n} cells (paper, sbrpg, budget {args.budget}), best of {args.repeats} rounds; serial in this "
           f"process: {serial:.2f} s ({serial / n:.2f} s/cell); local ray.init: {ray_start:.2f} s\n")
-    print("| executor | workers | wall s | cells/s | speed-up 2 vs 1 | overhead per cell (1 worker) |")
-    print("|---|---:|---:|---:|---:|---:|")
-    print(f"| serial (in process) | 1 | {serial:.2f} | {n / serial:.2f} | | |")
+    print("| executor | workers | wall s | cells/s | speed-up 2 vs 1 | overhead per cell (1 worker) | s per cell inside |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    print(f"| serial (in process) | 1 | {serial:.2f} | {n / serial:.2f} | | | {serial / n:.2f} |")
     for kind, workers in CONFIGS:
         wall, cells = best[kind, workers]
         ratio = f"{best[kind, 1][0] / wall:.2f}×" if workers == 2 else ""
         overhead = f"{(wall - cells) / n:.3f} s" if workers == 1 else ""
-        print(f"| {kind} | {workers} | {wall:.2f} | {n / wall:.2f} | {ratio} | {overhead} |")
+        print(f"| {kind} | {workers} | {wall:.2f} | {n / wall:.2f} | {ratio} | {overhead} | {cells / n:.2f} |")
+    print("\n(s per cell inside: the cells' own wall_s; if it grows with 2 workers, the second core was busy)")
     print("\nall rounds (wall s): " + "; ".join(f"{k if isinstance(k, str) else '%s×%d' % k}: "
                                               + ", ".join(f"{w:.1f}" for w, _ in v) for k, v in walls.items()))
 

@@ -226,6 +226,26 @@ class TestSweep:
         assert len(after) == 6 and all(after[key] == row for key, row in kept.items())
 
 
+def test_an_inadmissible_result_is_not_ok(monkeypatch, tmp_path):
+    """The cell's run ends, but its policy, judged exactly, is not admissible: status inadmissible (as
+    ``train`` exits 3), the numbers kept."""
+    from torch_lq.sweep import executors
+
+    grid = load_grid(write_grid(tmp_path, GRID))
+    cell = next(c for c in grid.cells if c.algo == "rpg")
+    real_train = api.train
+
+    def train(*args, **kwargs):
+        result = real_train(*args, **kwargs)
+        result.admissible = False
+        return result
+
+    monkeypatch.setattr(executors.api, "train", train)
+    outcome = executors.run_cell(cell, grid.systems[cell.system])
+    assert outcome["status"] == "inadmissible" and "not mean-square stabilising" in outcome["error"]
+    assert outcome["admissible"] is False and outcome["iterations"] == 3
+
+
 class TestResults:
     def test_signals_are_held_during_a_write(self, tmp_path):
         reached = False

@@ -38,9 +38,11 @@ def default_workers() -> int:
 def run_cell(cell: Cell, system: dict, threads: int = 1) -> dict:
     """Train one cell through :func:`torch_lq.trainers.api.train` and summarise it.
 
-    Returns the result columns of results.csv, ``status`` (``"ok"``/``"failed"``), ``error`` (the
-    exception's type and first line for a failed cell) and ``history`` (the curve's rows).  Any
-    ``Exception`` of the run is a failed cell; an interruption (KeyboardInterrupt, which includes
+    Returns the result columns of results.csv, ``status``, ``error`` and ``history`` (the curve's
+    rows).  ``status`` is ``"ok"``; ``"inadmissible"`` when the run ended but its policy, judged
+    exactly, is not admissible (the exit status 3 of ``train``); or ``"failed"`` with ``error``
+    the exception's type and first line: any ``Exception`` of the run fails the cell.  An
+    interruption (KeyboardInterrupt, which includes
     :class:`~torch_lq.trainers.recorder.TrainingInterrupted`) propagates, so it is never recorded.
     """
     torch.set_num_threads(threads)
@@ -53,9 +55,12 @@ def run_cell(cell: Cell, system: dict, threads: int = 1) -> dict:
         return dict(status="failed", error=f"{type(err).__name__}: {message[0] if message else ''}"[:500],
                     wall_s=time.perf_counter() - start)
     last = result.history[-1]
+    status, error = ("ok", "") if result.admissible else (
+        "inadmissible", "the returned policy is not mean-square stabilising (ρ(γ𝓛_K) ≥ 1, or K, Σ not finite, "
+                        "or Σ not positive definite; docs/theory.md §2)")
     return dict(relative_error=result.relative_error, abs_error=last["abs_error"], cost=result.cost,
                 optimal_cost=result.optimum.cost, env_steps=result.env_steps, iterations=result.iterations,
-                wall_s=time.perf_counter() - start, admissible=result.admissible, status="ok", error="",
+                wall_s=time.perf_counter() - start, admissible=result.admissible, status=status, error=error,
                 history=result.history)
 
 

@@ -16,9 +16,10 @@ _GROUP = ("system", "algo", "options", "budget")
 
 
 def summarize(rows: list[dict[str, str]]) -> list[dict]:
-    """One entry per (system, algo, options, budget): the seeds that succeeded and failed, and the
-    25/50/75 % quantiles (linear interpolation) of ``relative_error``, ``env_steps`` and ``wall_s``
-    over the succeeded ones.  Groups keep the order of their first row."""
+    """One entry per (system, algo, options, budget): the seeds that succeeded and the others, and the
+    25/50/75 % quantiles (linear interpolation) of ``relative_error`` (|f(K, Σ) − f*|/|f*| of the
+    returned policy, f* the Riccati optimum of docs/theory.md §5), ``env_steps`` and ``wall_s`` over
+    the succeeded ones.  Groups keep the order of their first row."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for row in rows:
         groups[tuple(row[c] for c in _GROUP)].append(row)
@@ -35,7 +36,7 @@ def summarize(rows: list[dict[str, str]]) -> list[dict]:
 
 def markdown_table(summary: list[dict]) -> str:
     """The summary as a markdown table (median [q1, q3] of the relative error, medians of the rest)."""
-    lines = ["| system | algo | options | budget | seeds ok | failed | relative error: median [q1, q3] "
+    lines = ["| system | algo | options | budget | seeds ok | not ok | relative error: median [q1, q3] "
              "| env steps (median) | wall s (median) |",
              "|---|---|---|---:|---:|---:|---|---:|---:|"]
     for e in summary:

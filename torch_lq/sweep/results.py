@@ -82,7 +82,7 @@ class ResultsFile:
         self.close()
 
     def finished(self, *, retry_failed: bool = False) -> set[tuple[str, ...]]:
-        """The keys of the recorded cells (with ``retry_failed``: only those that succeeded)."""
+        """The keys of the recorded cells (with ``retry_failed``: only those whose status is ok)."""
         return {key for key, row in self.rows.items() if not retry_failed or row["status"] == "ok"}
 
     def record(self, cell: Cell, outcome: dict) -> dict[str, str]:
