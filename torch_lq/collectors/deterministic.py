@@ -58,6 +58,9 @@ class DeterministicRollouts:
         torch.Size([8])
     """
 
+    #: rollouts simulated at a time (a working set under a megabyte at m = n = 4 in float32)
+    CHUNK = 16384
+
     def __init__(self, system: LQSystem, *, dtype: torch.dtype = torch.float64, device=None) -> None:
         if not isinstance(system, LQSystem):
             raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
@@ -132,17 +135,42 @@ class DeterministicRollouts:
             raise ValueError(f"common_random_numbers must be a positive integer dividing the batch {B}, got {crn!r}")
         if not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
-        # every buffer allocated once: fresh large tensors per step cost more than the arithmetic on CPU
-        new = lambda *shape: torch.empty(*shape, dtype=self.dtype, device=self.device)   # noqa: E731
-        negK = (-K).permute(1, 2, 0).contiguous()                   # [n, m, B]
-        x, x_next, u, tmp_x, tmp_u = new(m, B), new(m, B), new(n, B), new(m, B), new(n, B)
-        if initial_state is None:
-            torch.mm(self.X0_factor, self._normal(new(m, B), crn, generator), out=x)
-        else:
+        x0 = None
+        if initial_state is not None:
             x0 = torch.as_tensor(initial_state).to(device=self.device, dtype=self.dtype)
             if tuple(x0.shape) != (B, m) or not bool(torch.isfinite(x0).all()):
                 raise ValueError(f"initial_state must be a finite tensor of shape [B, m] = [{B}, {m}], "
                                  f"got shape {tuple(x0.shape)}")
+        # chunks over the index within the common-random-number blocks, so that each chunk keeps
+        # the sharing rule and its working set stays in cache (about CHUNK rollouts at a time)
+        per_block = B // crn
+        step = max(1, self.CHUNK // crn)
+        K4 = K.view(crn, per_block, n, m)
+        x04 = None if x0 is None else x0.view(crn, per_block, m)
+        costs, moment = [], torch.zeros(m, m, dtype=self.dtype, device=self.device) if state_moment else None
+        for start in range(0, per_block, step):
+            sl = slice(start, min(start + step, per_block))
+            cost, moment_sum = self._simulate(K4[:, sl].reshape(-1, n, m), horizon, generator, crn,
+                                              None if x04 is None else x04[:, sl].reshape(-1, m), state_moment)
+            costs.append(cost.view(crn, -1))
+            if moment is not None:
+                moment.add_(moment_sum, alpha=1.0 / B)
+        out = dict(cost=torch.cat(costs, dim=1).reshape(B).nan_to_num(nan=math.inf))
+        if moment is not None:
+            out["state_moment"] = moment
+        return out
+
+    def _simulate(self, K: torch.Tensor, horizon: int, generator: torch.Generator, crn: int,
+                  x0: torch.Tensor | None, state_moment: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(cost [B], Σ_t γ^t Σ_b x_t x_tᵀ or None) of one chunk: the hot loop."""
+        B, n, m = K.shape
+        # every buffer allocated once: fresh large tensors per step cost more than the arithmetic on CPU
+        new = lambda *shape: torch.empty(*shape, dtype=self.dtype, device=self.device)   # noqa: E731
+        negK = (-K).permute(1, 2, 0).contiguous()                   # [n, m, B]
+        x, x_next, u, tmp_x, tmp_u = new(m, B), new(m, B), new(n, B), new(m, B), new(n, B)
+        if x0 is None:
+            torch.mm(self.X0_factor, self._normal(new(m, B), crn, generator), out=x)
+        else:
             x.copy_(x0.mT)
         noise, scratch = new(self.noise_channels, B), new(self.noise_channels, B // crn)
         zx, zu = new(self.Vx.shape[0], B), new(self.Vu.shape[0], B)
@@ -160,7 +188,7 @@ class DeterministicRollouts:
             cost.addmm_(ones_m, torch.mm(self.Q, x, out=tmp_x).mul_(x), alpha=weight)
             cost.addmm_(ones_n, torch.mm(self.R, u, out=tmp_u).mul_(u), alpha=weight)
             if moment is not None:
-                moment.addmm_(x, x.mT, alpha=weight / B)
+                moment.addmm_(x, x.mT, alpha=weight)
             if t + 1 == horizon:
                 break
             torch.mm(self.A, x, out=x_next).addmm_(self.B, u)
@@ -177,10 +205,7 @@ class DeterministicRollouts:
                 x_next.addmm_(self.W_factor, self._normal(e, crn, generator, e_scratch))
             x, x_next = x_next, x
             weight *= gamma
-        out = dict(cost=cost.squeeze(0).nan_to_num(nan=math.inf))
-        if moment is not None:
-            out["state_moment"] = moment
-        return out
+        return cost.squeeze(0), moment
 
     @staticmethod
     def _gain_product(negK: torch.Tensor, x: torch.Tensor, *, out: torch.Tensor) -> torch.Tensor:
