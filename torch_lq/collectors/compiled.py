@@ -1,0 +1,168 @@
+"""The rollout of a batch as one function, compiled with ``torch.compile`` (docs/theory.md §1, §8).
+
+:class:`RolloutKernel` rolls out one linear-Gaussian policy u = −K_b x + L_b ε per batch element b
+for l steps of the dynamics of docs/theory.md §1 and returns, summed over time, exactly what the
+SB-RPG estimators need (docs/theory.md §8.2–§8.3):
+
+    f̂_b = Σ_t γ^t (x_tᵀQx_t + u_tᵀRu_t + τ log π(u_t|x_t)),      S_b = Σ_t γ^t x_t x_tᵀ,
+    W_b = Σ_t γ^t ε_t x_tᵀ,      E_b = Σ_t γ^t (ε_t ε_tᵀ − I).
+
+These are the time sums of :func:`~torch_lq.collectors.perturbed.rollout_statistics`'s per-step
+entries, computed from noise passed in (so the caller's generators own every draw) and without
+storing any per-step tensor.  The l-step loop is one Python function, so ``torch.compile`` fuses
+the whole rollout into a few kernels (CPU through inductor's C++ backend and gcc; CUDA through
+Triton); where compilation is unavailable or fails, the same function runs eagerly
+(:attr:`RolloutKernel.backend` says which, :attr:`RolloutKernel.compile_error` why).
+
+Noise layout: leading dims broadcast, so common random numbers cost nothing: noise of shape
+[l, S, 1, M, ·] against gains of shape [S, 4, M, n, m] gives the four rollouts of each index
+i the same x₀ and the same draws (the two-point layout of
+:class:`~torch_lq.collectors.PerturbedRolloutCollector`).
+
+Precision: float64 (the default of the library) or float32.  Compiled and eager agree to about
+1e-15 relative in float64 (the compiler reorders sums); in float32 the rollout itself carries
+about 1e-6 relative error in f̂ on the paper's system (measured against float64: median 4e-7, max
+4e-6 over 4096 rollouts of l = 12; ``tests/test_compiled.py`` states the tolerance it checks).
+That is far below the estimators' own noise, but it sets a floor on the accuracy a learner can
+reach: f̂-differences of antithetic pairs are computed from costs carrying ~1e-7·f̂ rounding.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+
+from torch_lq.envs import LQEnv
+
+__all__ = ["RolloutKernel", "rollout_sums"]
+
+
+def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
+                 L: torch.Tensor, dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, log_norm: torch.Tensor,
+                 discount: torch.Tensor, tau: float) -> tuple[torch.Tensor, ...]:
+    """(f̂, S, W, E) of the module docstring for batch dims ``*b`` (the function that is compiled).
+
+    Args:
+        x0: initial states [*b, m] (broadcastable).
+        action_noise: ε [l, *b, n] (broadcastable after dim 0).
+        noise: dynamics noise [l, *b, p + q + m_W] in :meth:`LQEnv.draw_noise`'s layout.
+        K: gains [*b, n, m]; L: Cholesky factors [*b, n, n].
+        dynamics: :attr:`LQEnv.dynamics_matrix` [m + n + m_W, (1 + p + q) m].
+        Q, R: the stage-cost matrices.
+        log_norm: Σ_i log|L_ii| + (n/2) log 2π [*b] (the policy's log normaliser).
+        discount: γ^t [l].
+        tau: temperature τ.
+
+    Returns:
+        f̂ [*b], S [*b, m, m], W [*b, n, m], E [*b, n, n]; a rollout whose state overflowed has +inf
+        (never NaN) in f̂ and in its moments.
+    """
+    m, n = K.shape[-1], K.shape[-2]
+    pq = dynamics.shape[-1] // m - 1
+    eye = torch.eye(n, dtype=K.dtype, device=K.device)
+    x = x0
+    cost = S = W = E = None
+    for t in range(discount.shape[0]):
+        eps, w = action_noise[t], noise[t]
+        u = -(K @ x.unsqueeze(-1)).squeeze(-1) + (L @ eps.unsqueeze(-1)).squeeze(-1)
+        g = discount[t]
+        stage = ((x @ Q) * x).sum(-1) + ((u @ R) * u).sum(-1) + tau * (-0.5 * (eps * eps).sum(-1) - log_norm)
+        moments = (x.unsqueeze(-1) * x.unsqueeze(-2), eps.unsqueeze(-1) * x.unsqueeze(-2),
+                   eps.unsqueeze(-1) * eps.unsqueeze(-2) - eye)
+        if cost is None:
+            cost, S, W, E = g * stage, g * moments[0], g * moments[1], g * moments[2]
+        else:
+            cost, S, W, E = cost + g * stage, S + g * moments[0], W + g * moments[1], E + g * moments[2]
+        batch = u.shape[:-1]
+        inputs = torch.cat([x.expand(*batch, m), u, w[..., pq:].expand(*batch, w.shape[-1] - pq)], dim=-1)
+        Y = (inputs @ dynamics).unflatten(-1, (1 + pq, m))
+        x = Y[..., 0, :] + (w[..., :pq].unsqueeze(-2) @ Y[..., 1:, :]).squeeze(-2) if pq else Y[..., 0, :]
+    batch, inf = x.shape[:-1], math.inf
+    return (cost.expand(batch).nan_to_num(nan=inf), S.expand(*batch, m, m).nan_to_num(nan=inf),
+            W.expand(*batch, n, m).nan_to_num(nan=inf), E.expand(*batch, n, n).clone())
+
+
+class RolloutKernel:
+    """:func:`rollout_sums` for one system, horizon, discount and temperature, compiled when possible.
+
+    Args:
+        system: an :class:`~torch_lq.system.LQSystem` (or an :class:`~torch_lq.envs.LQEnv`, whose
+            packed matrices are used).
+        horizon: rollout length l.
+        gamma: discount γ; tau: temperature τ ≥ 0.
+        dtype: torch.float64 (default: the system's) or torch.float32.
+        device: where the matrices live (default: the system's device).
+        compile: True (compile; failure raises), False (eager), or None (default: compile, and fall
+            back to eager if compilation is unavailable or fails, recording why).
+
+    Attributes:
+        backend: ``"inductor"`` or ``"eager"``, the path the last call took.
+        compile_error: why the automatic fallback chose eager (None otherwise).
+        compile_seconds: wall time of the first (compiling) call, None before it.
+
+    Examples:
+        >>> import torch
+        >>> from torch_lq import LQSystem
+        >>> kernel = RolloutKernel(LQSystem.paper(), horizon=3, gamma=0.5, tau=0.1, compile=False)
+        >>> g = torch.Generator().manual_seed(0)
+        >>> f, S, W, E = kernel(torch.randn(8, 1, generator=g, dtype=torch.float64),
+        ...                     torch.randn(3, 8, 3, generator=g, dtype=torch.float64),
+        ...                     torch.randn(3, 8, 4, generator=g, dtype=torch.float64),
+        ...                     torch.zeros(3, 1, dtype=torch.float64), torch.eye(3, dtype=torch.float64))
+        >>> f.shape, S.shape, kernel.backend
+        (torch.Size([8]), torch.Size([8, 1, 1]), 'eager')
+    """
+
+    def __init__(self, system, *, horizon: int, gamma: float, tau: float, dtype: torch.dtype | None = None,
+                 device=None, compile: bool | None = None) -> None:
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        if not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau >= 0):
+            raise ValueError(f"tau must be a finite number ≥ 0, got {tau!r}")
+        if not (isinstance(gamma, (int, float)) and 0 < gamma <= 1):
+            raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
+        if compile not in (None, True, False):
+            raise ValueError(f"compile must be True, False or None (automatic), got {compile!r}")
+        env = system if isinstance(system, LQEnv) else LQEnv(system, dtype=dtype, device=device, seed=0)
+        self.env = env
+        self.dtype, self.device = env.dtype, env.device
+        self.horizon, self.gamma, self.tau = horizon, float(gamma), float(tau)
+        self.dynamics = env.dynamics_matrix
+        self.Q, self.R = env.system.Q, env.system.R
+        self.initial_factor = env.initial_factor
+        self.discount = self.gamma ** torch.arange(horizon, dtype=self.dtype, device=self.device)
+        self.mode = compile
+        self.backend = "eager" if compile is False else "inductor"
+        self.compile_error: str | None = None
+        self.compile_seconds: float | None = None
+        self._compiled = None if compile is False else torch.compile(rollout_sums, dynamic=False, fullgraph=True)
+
+    @property
+    def noise_dim(self) -> int:
+        """Width p + q + m_W of the dynamics noise."""
+        return self.env.noise_dim
+
+    def __call__(self, x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
+                 L: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """(f̂, S, W, E) (see :func:`rollout_sums`) for x0 [*b, m], ε [l, *b, n], noise [l, *b, ·], K, L."""
+        if action_noise.shape[0] != self.horizon or noise.shape[0] != self.horizon:
+            raise ValueError(f"action_noise and noise must have horizon={self.horizon} as dim 0, got "
+                             f"{tuple(action_noise.shape)} and {tuple(noise.shape)}")
+        log_norm = L.diagonal(dim1=-2, dim2=-1).abs().log().sum(-1) + 0.5 * L.shape[-1] * math.log(2 * math.pi)
+        args = (x0, action_noise, noise, K, L, self.dynamics, self.Q, self.R, log_norm, self.discount, self.tau)
+        if self._compiled is None:
+            return rollout_sums(*args)
+        first = self.compile_seconds is None
+        start = time.perf_counter()
+        try:
+            out = self._compiled(*args)
+        except Exception as err:             # noqa: BLE001 -- any compiler failure; re-raised unless automatic
+            if self.mode is True:
+                raise
+            self._compiled, self.backend = None, "eager"
+            self.compile_error = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+            return rollout_sums(*args)
+        if first:
+            self.compile_seconds = time.perf_counter() - start
+        return out

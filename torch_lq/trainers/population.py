@@ -1,0 +1,465 @@
+"""Many SB-RPG learners in one batch (docs/theory.md §8): :class:`PopulationSBRPGTrainer`.
+
+S independent learners — different seeds and, optionally, different scalar settings ``lr_K``,
+``lr_Sigma``, ``radius`` — advance together: one Python-level iteration rolls out every learner's
+4M perturbed policies as one tensor batch [S, 4, M] (:class:`~torch_lq.collectors.compiled.RolloutKernel`)
+and updates all of them with vectorised tensor code; there is no Python loop over learners except
+to draw each learner's random numbers from its own generator (so a learner's stream does not
+depend on the others).
+
+Each learner runs the algorithm of :class:`~torch_lq.trainers.sbrpg.SBRPGTrainer` (whose module
+docstring is the specification): the same defaults (read from :data:`~torch_lq.trainers.sbrpg.DEFAULTS`
+and resolved by building one ``SBRPGTrainer`` per distinct setting, which also does every argument
+check), the estimator of :class:`~torch_lq.objectives.sbrpg.SBRPGLoss` (two-point antithetic pairs
+on common random numbers with the cross-fitted noise control variates, or the paper's one-point
+estimate; exact Cholesky or the paper's pull-back), the curvature-normalised or fixed step rule with
+the Σ trust region, the polynomial-decay average, the cost test on common random numbers with
+halving retries, the revert on a diverged batch and the divergence stop with its trusted iterate.
+Per learner, as masks: a learner whose cost test rejects a step halves its own scale while the
+others move on; a learner that stops (divergence) or whose budget allows no further batch is
+frozen and its transitions are no longer counted.  ``env_steps`` is per learner and never exceeds
+``budget`` (batches and cost tests, as in the single-learner trainer).
+
+What differs from running :func:`~torch_lq.trainers.sbrpg.train_sbrpg` S times: the random
+numbers are drawn in another layout (so results agree statistically, not bit for bit), the
+``pathwise`` control variates are not available (refused), and the history holds row 0 and the
+final row (plus every ``history_every``-th iteration), because an exact evaluation per iteration
+per learner would cost more than the training.  On CUDA (``device="cuda"``) every tensor and
+generator lives on the device; the hot loop (the l-step rollout) has no host synchronisation, the
+iteration's bookkeeping a few (the retry loop asks whether any learner still needs a cost test).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+import tqdm
+
+from torch_lq import exact
+from torch_lq._validation import check_seed
+from torch_lq.collectors.compiled import RolloutKernel
+from torch_lq.collectors.perturbed import crn_blocks, sphere_perturbations
+from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
+from torch_lq.system import LQSystem
+from torch_lq.trainers.common import TrainResult, initial_policy, judge_admissible, progress_row
+from torch_lq.trainers.sbrpg import DEFAULT_BUDGET, DEFAULTS, SBRPGTrainer
+
+__all__ = ["PopulationSBRPGTrainer", "train_population", "PER_LEARNER"]
+
+#: Settings that may differ between learners (a scalar, or one value per learner).
+PER_LEARNER = ("lr_K", "lr_Sigma", "radius")
+
+
+def _per_learner(name: str, value, count: int) -> list:
+    """A list of ``count`` values from one value or a list of one per learner (a tuple is one value:
+    a radius pair (r₁, r₂))."""
+    if isinstance(value, list):
+        if len(value) != count:
+            raise ValueError(f"{name} must be one value or one per learner ({count}), got {len(value)} values")
+        return list(value)
+    return [value] * count
+
+
+@dataclass
+class _Estimates:
+    """Per-learner estimates of one batch ([S, ...]); ``finite`` marks learners whose batch is usable."""
+
+    finite: torch.Tensor
+    cost: torch.Tensor
+    direction_K: torch.Tensor
+    grad_Sigma: torch.Tensor
+    curvature: torch.Tensor
+
+
+def _cross_fitted(y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """SBRPGLoss's cross-fitted control variates (``objectives/sbrpg._cross_fitted``) for each learner:
+    y [S, M] − z β̂ with β̂ fitted on the other half (even/odd pairs); y where that is not smaller."""
+    if y.shape[-1] < 4 * (z.shape[-1] + 1):
+        return y
+    res = torch.empty_like(y)
+    folds = (slice(0, None, 2), slice(1, None, 2))
+    eye = torch.eye(z.shape[-1], dtype=y.dtype, device=y.device)
+    for fit, apply in (folds, folds[::-1]):
+        zf, yf = z[:, fit], y[:, fit]
+        gram = zf.mT @ zf
+        ridge = 1e-12 * gram.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(torch.finfo(y.dtype).tiny)
+        beta = torch.linalg.solve_ex(gram + ridge[:, None, None] * eye, (zf.mT @ yf.unsqueeze(-1)))[0]
+        res[:, apply] = y[:, apply] - (z[:, apply] @ beta).squeeze(-1)
+    ratio = (res * res).sum(-1) / (y * y).sum(-1).clamp_min(torch.finfo(y.dtype).tiny)
+    return torch.where((ratio < 1).unsqueeze(-1), res, y)
+
+
+def _mean_direction(values: torch.Tensor, delta: torch.Tensor, dim: int) -> torch.Tensor:
+    """dim · mean_i values_i Δ_i / ‖Δ_i‖² over dim 1 (the zeroth-order estimate, docs/theory.md §8.2)."""
+    sq_norm = (delta * delta).sum((-2, -1))
+    return dim * ((values / sq_norm)[..., None, None] * delta).mean(1)
+
+
+class PopulationSBRPGTrainer:
+    """S SB-RPG learners stepping in one batch (module docstring).
+
+    Args:
+        system: the LQ system (shared by all learners).
+        budget: environment steps per learner (a hard cap, as in SBRPGTrainer).
+        seeds: one seed per learner (integers in [0, 2**63)).
+        lr_K, lr_Sigma, radius: a value for all learners or a list with one per learner (a radius is r
+            or a tuple (r₁, r₂), as in SBRPGTrainer).
+        device: where every tensor and generator lives (default: the system's device).
+        dtype: torch.float64 (default: the system's) or torch.float32 (see
+            :mod:`torch_lq.collectors.compiled` for its accuracy cost).
+        compile: the rollout kernel's ``compile`` (False: eager, the default on CPU, where
+            compiling takes about a minute; None: compile, eager if that fails; True: compile).
+            ``"auto"`` (default): None on CUDA, False on CPU.
+        K0, Sigma0: initial policy of every learner (default K = 0, Σ = 0.5·I, checked admissible).
+        history_every: also record a history row every this many iterations (None: row 0 and the
+            final row only).
+        **settings: the other keyword arguments of :class:`~torch_lq.trainers.sbrpg.SBRPGTrainer`
+            (defaults :data:`~torch_lq.trainers.sbrpg.DEFAULTS`); ``control_variates="pathwise"`` is refused.
+    """
+
+    def __init__(self, system: LQSystem, *, budget: int = DEFAULT_BUDGET, seeds: Sequence[int], lr_K=None,
+                 lr_Sigma=None, radius=None, device=None, dtype: torch.dtype | None = None,
+                 compile: bool | None | str = "auto", K0=None,
+                 Sigma0=None, history_every: int | None = None, **settings) -> None:
+        if not isinstance(system, LQSystem):
+            raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
+        if isinstance(seeds, (int, str)) or not hasattr(seeds, "__len__") or len(seeds) == 0:
+            raise ValueError(f"seeds must be a non-empty list of integer seeds, got {seeds!r}")
+        self.seeds = [check_seed(f"seeds[{i}]", s) for i, s in enumerate(seeds)]
+        if history_every is not None and (isinstance(history_every, bool) or not isinstance(history_every, int)
+                                          or history_every < 1):
+            raise ValueError(f"history_every must be a positive integer or None, got {history_every!r}")
+        S = len(self.seeds)
+        per = {name: _per_learner(name, value, S) for name, value in
+               (("lr_K", DEFAULTS["lr_K"] if lr_K is None else lr_K),
+                ("lr_Sigma", DEFAULTS["lr_Sigma"] if lr_Sigma is None else lr_Sigma), ("radius", radius))}
+        resolved = self._resolve(system, budget, settings, per)
+        self.settings = resolved[0]
+        self.device = torch.device(device) if device is not None else system.device
+        self.system = system
+        sim = system.to(device=self.device, dtype=dtype or system.dtype)
+        self.dtype, self.S, self.history_every = sim.dtype, S, history_every
+        cfg = self.settings
+        self.budget, self.M, self.l = cfg["budget"], cfg["rollouts"], cfg["horizon"]
+        self.blocks = crn_blocks(cfg["estimator"])
+        self.P = cfg["probe_rollouts"]
+        self.frames_per_batch = self.blocks * self.M * self.l
+        self.probe_frames = 2 * self.P * self.l
+        if compile == "auto":
+            compile = None if self.device.type == "cuda" else False
+        self.kernel = RolloutKernel(sim, horizon=self.l, gamma=system.gamma, tau=system.tau, compile=compile)
+        opts = dict(dtype=self.dtype, device=self.device)
+        self.lr_K, self.lr_Sigma = (torch.tensor(per[k], **opts) for k in ("lr_K", "lr_Sigma"))
+        radii = torch.tensor([r[1]["radius"] for r in resolved[1]], **opts)          # [S, 2]
+        self.radius_K, self.radius_L = radii[:, 0], radii[:, 1]
+        policy = initial_policy(system, K0, Sigma0)
+        self.K = policy.K.detach().to(**opts).expand(S, -1, -1).clone()
+        self.L = policy.scale_tril.detach().to(**opts).expand(S, -1, -1).clone()
+        self.K_avg, self.Sigma_avg = self.K.clone(), self.L @ self.L.mT
+        self._generators = [self._make_generators(seed) for seed in self.seeds]
+        zeros = lambda dtype: torch.zeros(S, dtype=dtype, device=self.device)      # noqa: E731
+        self.iteration, self.rejected, self.diverged_batches = zeros(torch.int64), zeros(torch.int64), zeros(torch.int64)
+        self.env_steps = zeros(torch.int64)
+        self.scale = torch.ones(S, **opts)
+        self.stopped = zeros(torch.bool)
+        self.reasons: list[str | None] = [None] * S
+        self.trusted_cost = torch.full((S,), math.inf, **opts)
+        self.trusted_K, self.trusted_Sigma = self.K.clone(), self.K_avg.new_zeros(self.Sigma_avg.shape)
+        self.first_cost = torch.full((S,), math.nan, **opts)
+        self.curvature = torch.zeros_like(self.Sigma_avg)
+        self.has_curvature = zeros(torch.bool)
+        self.previous_K, self.previous_L, self.has_previous = self.K.clone(), self.L.clone(), zeros(torch.bool)
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def _resolve(system, budget, settings, per) -> tuple[dict, list]:
+        """Check every setting with :class:`SBRPGTrainer` (once per distinct per-learner tuple) and read
+        the resolved values (horizon, radius, probe size, control variates) from its ``settings``."""
+        unknown = sorted(set(settings) - set(DEFAULTS))
+        if unknown:
+            raise TypeError(f"PopulationSBRPGTrainer got unexpected keyword argument(s) {unknown}")
+        cache, out = {}, []
+        for values in zip(*(per[name] for name in PER_LEARNER)):
+            key = repr(values)
+            if key not in cache:
+                cache[key] = SBRPGTrainer(system, budget=budget, **dict(zip(PER_LEARNER, values)), **settings).settings
+            out.append((values, cache[key]))
+        base = dict(out[0][1])
+        if base["control_variates"] not in (False, True):
+            raise ValueError(f"control_variates={base['control_variates']!r} is not available in the population "
+                             f"trainer (only the noise control variates or none); use train_sbrpg for it")
+        if base["control_variates"] and base["estimator"] != "two_point":
+            raise ValueError("control_variates need estimator='two_point'")
+        known = {"budget", "rollouts", "horizon", "estimator", "pullback", "radius", "step_rule", "lr_K", "lr_Sigma",
+                 "decay", "decay_start", "averaging", "curvature_ema", "probe_rollouts", "max_increase",
+                 "max_retries", "control_variates", "divergence_factor"}
+        extra = sorted(set(base) - known)
+        if extra:
+            raise ValueError(f"SBRPGTrainer has settings the population trainer does not implement: {extra}")
+        return base, out
+
+    def _make_generators(self, seed: int) -> tuple[torch.Generator, ...]:
+        """Three generators (rollout noise, perturbations, cost tests) derived from ``seed`` as
+        :meth:`PerturbedRolloutCollector.set_seed` derives its own."""
+        derived = torch.randint(0, 2 ** 32, (3,), generator=torch.Generator().manual_seed(int(seed))).tolist()
+        return tuple(torch.Generator(device=self.device).manual_seed(d) for d in derived)
+
+    # ------------------------------------------------------------------ random draws
+    def _noise(self, mask: list[bool], count: int, blocks: int, which: int) -> tuple[torch.Tensor, ...]:
+        """x0 [S, blocks, count, m], ε [l, S, blocks, count, n], noise [l, S, blocks, count, d] from each
+        learner's generator ``which`` (zeros for learners not in ``mask``)."""
+        m, n, d, l = self.K.shape[-1], self.K.shape[-2], self.kernel.noise_dim, self.l
+        width = m + l * (n + d)
+        opts = dict(dtype=self.dtype, device=self.device)
+        zero = torch.zeros(blocks * count, width, **opts)
+        Z = torch.stack([torch.randn(blocks * count, width, generator=gen[which], **opts) if on else zero
+                         for on, gen in zip(mask, self._generators)]).view(self.S, blocks, count, width)
+        x0 = Z[..., :m] @ self.kernel.initial_factor.mT
+        eps = Z[..., m:m + l * n].unflatten(-1, (l, n)).movedim(-2, 0)
+        noise = Z[..., m + l * n:].unflatten(-1, (l, d)).movedim(-2, 0)
+        return x0, eps, noise
+
+    def _perturbations(self, mask: list[bool]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(U [S, M, n, m], V [S, M, n, n]) on each learner's spheres (zeros outside ``mask``)."""
+        n, m, M = self.K.shape[-2], self.K.shape[-1], self.M
+        opts = dict(dtype=self.dtype, device=self.device)
+        U, V = [], []
+        for s, (on, gen) in enumerate(zip(mask, self._generators)):
+            if not on:
+                U.append(torch.zeros(M, n, m, **opts)), V.append(torch.zeros(M, n, n, **opts))
+                continue
+            U.append(sphere_perturbations(M, (n, m), float(self.radius_K[s]), generator=gen[1], **opts))
+            V.append(sphere_perturbations(M, (n, n), float(self.radius_L[s]), generator=gen[1],
+                                          lower_triangular=True, **opts))
+        return torch.stack(U), torch.stack(V)
+
+    # ------------------------------------------------------------------ the estimator
+    def _estimates(self, active: list[bool]) -> _Estimates:
+        """One batch of every active learner and its estimates (SBRPGLoss's formulas, per learner)."""
+        n, m = self.K.shape[-2], self.K.shape[-1]
+        U, V = self._perturbations(active)
+        zK, zL = torch.zeros_like(U), torch.zeros_like(V)
+        two = self.blocks == 4
+        dK = torch.stack([U, -U, zK, zK] if two else [U, zK], 1)
+        dL = torch.stack([zL, zL, V, -V] if two else [zL, V], 1)
+        x0, eps, noise = self._noise(active, self.M, 1 if two else 2, 0)
+        f, S_i, W, E = self.kernel(x0, eps, noise, self.K[:, None, None] + dK, self.L[:, None, None] + dL)
+        d_K, d_L = n * m, n * (n + 1) // 2
+        finite = torch.isfinite(f).all(-1).all(-1) & torch.isfinite(S_i).flatten(1).all(-1)
+        f = torch.where(finite[:, None, None], f, 0.0)
+        if two:
+            diff_K, diff_L = f[:, 0] - f[:, 1], f[:, 2] - f[:, 3]
+            if self.settings["control_variates"]:
+                W, E = (torch.where(finite.view(-1, 1, 1, 1, 1), v, 0.0) for v in (W, E))
+                z_K = (U @ (W[:, 0] + W[:, 1]).mT).flatten(-2)
+                z_L = torch.cat([(V @ E[:, 2]).flatten(-2), (V @ (W[:, 2] + W[:, 3])).flatten(-2)], dim=-1)
+                diff_K, diff_L = _cross_fitted(diff_K, z_K), _cross_fitted(diff_L, z_L)
+            grad_K, grad_L = _mean_direction(diff_K, U, d_K) / 2, _mean_direction(diff_L, V, d_L) / 2
+        else:
+            grad_K, grad_L = _mean_direction(f[:, 0], U, d_K), _mean_direction(f[:, 1], V, d_L)
+        if self.settings["pullback"] == "cholesky":
+            G = sigma_gradient(self.L, grad_L)
+        else:
+            G = paper_sigma_gradient(self.L, grad_L)
+            G = (G + G.mT) / 2
+        eye = torch.eye(m, dtype=self.dtype, device=self.device)
+        S_hat = torch.where(finite.view(-1, 1, 1), S_i.mean((1, 2)), eye)
+        S_hat = (S_hat + S_hat.mT) / 2
+        g, l, tau = self.system.gamma, self.l, self.system.tau
+        curvature = (1 - g) / (1 - g ** l) * G + 0.5 * tau * torch.cholesky_inverse(self.L)
+        direction, info = torch.linalg.solve_ex(S_hat, grad_K.mT)
+        finite = finite & (info == 0) & torch.isfinite(grad_K).flatten(1).all(-1) & \
+            torch.isfinite(G).flatten(1).all(-1) & torch.isfinite(direction).flatten(1).all(-1)
+        return _Estimates(finite=finite, cost=f.mean((1, 2)), direction_K=direction.mT, grad_Sigma=G,
+                          curvature=(curvature + curvature.mT) / 2)
+
+    # ------------------------------------------------------------------ one iteration of every learner
+    def active(self) -> torch.Tensor:
+        """Learners that take another batch: not stopped and their budget fits one."""
+        return ~self.stopped & (self.env_steps + self.frames_per_batch <= self.budget)
+
+    def step(self) -> bool:
+        """One iteration of every active learner; False (nothing done) when none is active."""
+        active = self.active()
+        mask = active.tolist()
+        if not any(mask):
+            return False
+        K_old, L_old = self.K.clone(), self.L.clone()
+        est = self._estimates(mask)
+        self.env_steps += active * self.frames_per_batch
+        bad, good = active & ~est.finite, active & est.finite
+        self.diverged_batches = torch.where(bad, self.diverged_batches + 1, torch.where(good, 0, self.diverged_batches))
+        stop_bad = bad & (self.diverged_batches > self.settings["max_retries"])
+        revert = bad & ~stop_bad
+        back = revert & self.has_previous
+        self.K = torch.where(back[:, None, None], self.previous_K, self.K)
+        self.L = torch.where(back[:, None, None], self.previous_L, self.L)
+        self.has_previous &= ~revert
+        self.scale = torch.where(revert, self.scale / 2, self.scale)
+        self.rejected += revert
+        stop_cost = self._divergence(good, est.cost, K_old, L_old @ L_old.mT)
+        self._stop(stop_bad, lambda s: f"iteration {int(self.iteration[s]) + 1}: {int(self.diverged_batches[s])} "
+                                       f"consecutive batches diverged (a rollout or an estimate was not finite)")
+        go = good & ~stop_cost
+        eta_K, eta_Sigma = self._step_sizes(go, est, L_old)
+        self._safeguarded_step(go, K_old, L_old, est, eta_K, eta_Sigma)
+        self._finish(revert | go)
+        self.iteration += stop_bad | stop_cost
+        return True
+
+    def _stop(self, mask: torch.Tensor, reason) -> None:
+        if bool(mask.any()):
+            for s in mask.nonzero().flatten().tolist():
+                self.reasons[s] = reason(s)
+            self.stopped |= mask
+
+    def _divergence(self, good, cost, K_old, Sigma_old) -> torch.Tensor:
+        """SBRPGTrainer._diverged for every learner of ``good``: update the trusted iterate; the stop mask."""
+        unset = torch.isinf(self.trusted_cost)
+        self.first_cost = torch.where(good & unset, cost, self.first_cost)
+        lower = good & (unset | (cost < self.trusted_cost))
+        self.trusted_cost = torch.where(lower, cost, self.trusted_cost)
+        self.trusted_K = torch.where(lower[:, None, None], K_old, self.trusted_K)
+        self.trusted_Sigma = torch.where(lower[:, None, None], Sigma_old, self.trusted_Sigma)
+        lowest = self.trusted_cost
+        factor = self.settings["divergence_factor"]
+        stop = good & ~lower & ~(cost - lowest <= factor * torch.maximum(lowest.abs(), self.first_cost.abs()))
+        self._stop(stop, lambda s: f"iteration {int(self.iteration[s]) + 1}: the measured cost {float(cost[s]):.6g} "
+                                   f"exceeds the lowest so far ({float(lowest[s]):.6g}) by more than "
+                                   f"divergence_factor={factor:g} times the cost's scale")
+        return stop
+
+    def _step_sizes(self, go, est: _Estimates, L) -> tuple[torch.Tensor, torch.Tensor]:
+        """SBRPGTrainer._step_sizes per learner: (η₁ [S], η₂ [S]), η₂ capped by the Σ trust region."""
+        cfg = self.settings
+        s = (cfg["decay_start"] / (cfg["decay_start"] + self.iteration.to(self.dtype))) ** cfg["decay"]
+        if cfg["step_rule"] == "fixed":
+            eta_K, eta_Sigma = self.lr_K * s, self.lr_Sigma * s
+        else:
+            M_hat = torch.where(go[:, None, None], est.curvature, 0.0)
+            ema = torch.where(self.has_curvature[:, None, None], self.curvature.lerp(M_hat, cfg["curvature_ema"]),
+                              M_hat)
+            self.curvature = torch.where(go[:, None, None], ema, self.curvature)
+            self.has_curvature |= go
+            g, l, tau = self.system.gamma, self.l, self.system.tau
+            norm_K = torch.linalg.matrix_norm(self.curvature, ord=2)
+            norm_Sigma = torch.linalg.matrix_norm(L.mT @ self.curvature @ L, ord=2).clamp_min(tau / 2)
+            eta_K = torch.where(norm_K > 0, self.lr_K * s / norm_K, 0.0)
+            eta_Sigma = torch.where(norm_Sigma > 0, self.lr_Sigma * s * (1 - g) / ((1 - g ** l) * norm_Sigma), 0.0)
+        G = torch.where(go[:, None, None], est.grad_Sigma, 0.0)          # a diverged learner's Ĝ is not finite
+        eig = torch.linalg.eigvalsh(L.mT @ G @ L)
+        top, low = eig[:, -1], eig[:, 0]
+        eta_Sigma = torch.where(top > 0, torch.minimum(eta_Sigma, 0.5 / top), eta_Sigma)
+        eta_Sigma = torch.where(low < 0, torch.minimum(eta_Sigma, 1.0 / -low), eta_Sigma)
+        return eta_K, eta_Sigma
+
+    def _safeguarded_step(self, go, K_old, L_old, est: _Estimates, eta_K, eta_Sigma) -> None:
+        """SBRPGTrainer._safeguarded_step per learner: propose, test, halve on rejection."""
+        pending = go.clone()
+        Sigma_old = L_old @ L_old.mT
+        for _ in range(self.settings["max_retries"] + 1):
+            if not bool(pending.any()):
+                return
+            K_new = K_old - (self.scale * eta_K)[:, None, None] * est.direction_K
+            Sigma_new = Sigma_old - (self.scale * eta_Sigma)[:, None, None] * (Sigma_old @ est.grad_Sigma @ Sigma_old)
+            Sigma_new = (Sigma_new + Sigma_new.mT) / 2
+            finite = torch.isfinite(K_new).flatten(1).all(-1) & torch.isfinite(Sigma_new).flatten(1).all(-1)
+            safe = torch.where(finite[:, None, None], Sigma_new, Sigma_old)
+            L_new, info = torch.linalg.cholesky_ex(safe)
+            valid = pending & finite & (info == 0)
+            near = (torch.linalg.matrix_norm(K_new - K_old) <= self.radius_K) & \
+                (torch.linalg.matrix_norm(L_new - L_old) <= self.radius_L)
+            accept = valid & (near if self.P else torch.ones_like(near))
+            need = valid & ~accept
+            no_budget = need & (self.env_steps + self.probe_frames > self.budget)
+            test = need & ~no_budget
+            if self.P and bool(test.any()):
+                accept |= test & self._cost_test(test, K_old, L_old, K_new, L_new)
+                self.env_steps += test * self.probe_frames
+            self.K = torch.where(accept[:, None, None], K_new, self.K)
+            self.L = torch.where(accept[:, None, None], L_new, self.L)
+            self.previous_K = torch.where(accept[:, None, None], K_old, self.previous_K)
+            self.previous_L = torch.where(accept[:, None, None], L_old, self.previous_L)
+            self.has_previous |= accept
+            self.scale = torch.where(accept, (2 * self.scale).clamp_max(1.0), self.scale)
+            reject = pending & ~accept & ~no_budget
+            self.scale = torch.where(reject, self.scale / 2, self.scale)
+            self.rejected += reject
+            pending = reject
+
+    @torch.no_grad()
+    def _cost_test(self, test, K_old, L_old, K_new, L_new) -> torch.Tensor:
+        """Mean cost increase of (K', L') over (K, L) on P common-random-number rollouts ≤ κ·mean|f̂| [S]."""
+        x0, eps, noise = self._noise(test.tolist(), self.P, 1, 2)
+        K = torch.stack([K_old, K_new], 1)[:, :, None]
+        L = torch.stack([L_old, L_new], 1)[:, :, None]
+        f = self.kernel(x0, eps, noise, K, L)[0]
+        increase = (f[:, 1] - f[:, 0]).mean(-1)
+        return torch.isfinite(increase) & (increase <= self.settings["max_increase"] * f[:, 0].abs().mean(-1))
+
+    def _finish(self, mask) -> None:
+        self.iteration += mask
+        q = self.settings["averaging"]
+        if q is not None:
+            w = ((q + 1) / (self.iteration.to(self.dtype) + q)).where(mask, 0.0)[:, None, None]
+            self.K_avg = self.K_avg.lerp(self.K, w)
+            self.Sigma_avg = self.Sigma_avg.lerp(self.L @ self.L.mT, w)
+
+    # ------------------------------------------------------------------ results
+    def returned_parameters(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K [S, n, m], Σ [S, n, n]) each learner returns: trusted iterate if stopped, else the average."""
+        if self.settings["averaging"] is None:
+            K, Sigma = self.K, self.L @ self.L.mT
+        else:
+            K, Sigma = self.K_avg, self.Sigma_avg
+        use = (self.stopped & torch.isfinite(self.trusted_cost))[:, None, None]
+        return torch.where(use, self.trusted_K, K).clone(), torch.where(use, self.trusted_Sigma, Sigma).clone()
+
+    def rows(self, optimum: exact.RiccatiSolution) -> list[dict]:
+        """One history row per learner for its returned policy (exact evaluation on the CPU, float64)."""
+        K, Sigma = (v.to(device=self.system.device, dtype=self.system.dtype) for v in self.returned_parameters())
+        iterations, steps = self.iteration.tolist(), self.env_steps.tolist()
+        return [progress_row(self.system, optimum, K[s], Sigma[s], iteration=iterations[s], env_steps=steps[s])
+                for s in range(self.S)]
+
+
+def train_population(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seeds: Sequence[int], progress: bool = False,
+                     optimum: exact.RiccatiSolution | None = None, **settings) -> list[TrainResult]:
+    """Train one SB-RPG learner per seed in one batch; one :class:`TrainResult` per learner, in ``seeds`` order.
+
+    ``settings`` are those of :class:`PopulationSBRPGTrainer` (per-learner ``lr_K``/``lr_Sigma``/``radius``,
+    ``device``, ``dtype``, ``compile``, ``history_every``, and SBRPGTrainer's keyword arguments).  Each
+    result's history has row 0, every ``history_every``-th iteration and the final row; ``wall_s`` is
+    the population's wall time (all learners together); ``admissible`` is judged exactly after the run.
+
+    Examples:
+        >>> from torch_lq import LQSystem
+        >>> results = train_population(LQSystem.paper(), budget=100_000, seeds=[0, 1])
+        >>> [r.env_steps <= 100_000 for r in results], [r.admissible for r in results]
+        ([True, True], [True, True])
+    """
+    start = time.perf_counter()
+    trainer = PopulationSBRPGTrainer(system, budget=budget, seeds=seeds, **settings)
+    optimum = exact.solve_riccati(system) if optimum is None else optimum
+    histories = [[row] for row in trainer.rows(optimum)]
+    every = trainer.history_every
+    bar = tqdm.tqdm(total=trainer.budget, desc=f"sbrpg ×{trainer.S}", unit="step", disable=not progress)
+    while trainer.step():
+        bar.update(int(trainer.env_steps.max()) - bar.n)
+        if every is not None and int(trainer.iteration.max()) % every == 0:
+            for history, row in zip(histories, trainer.rows(optimum)):
+                if row["iteration"] != history[-1]["iteration"]:
+                    history.append(row)
+    for history, row in zip(histories, trainer.rows(optimum)):
+        if row["iteration"] != history[-1]["iteration"]:
+            history.append(row)
+    bar.close()
+    wall = time.perf_counter() - start
+    K, Sigma = (v.to(device=system.device, dtype=system.dtype) for v in trainer.returned_parameters())
+    steps = trainer.env_steps.tolist()
+    return [TrainResult(K=K[s], Sigma=Sigma[s], history=histories[s], env_steps=steps[s], wall_s=wall,
+                        optimum=optimum, stopped=trainer.reasons[s], admissible=judge_admissible(system, K[s], Sigma[s]))
+            for s in range(trainer.S)]
