@@ -122,3 +122,32 @@ def test_library_errors_are_one_line(capsys, tmp_path):
     policy.write_text(json.dumps({"K": [[40.0], [40.0], [40.0]], "Sigma": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}))
     assert_refused(capsys, "the initial gain K0 is not admissible", "train", "paper", "--algo", "sbrpg", "--init",
                    str(policy))
+
+
+@pytest.mark.parametrize("command", ["evaluate", "simulate"])
+def test_binary_policy_file_is_one_line_naming_the_file(capsys, tmp_path, command):
+    """Issue 10 §6: a binary policy file was a UnicodeDecodeError traceback without the file name."""
+    policy = tmp_path / "policy.json"
+    policy.write_bytes(b"\x80\x04\x95\xff\xfe" + bytes(range(256)))
+    line = assert_refused(capsys, "is not a UTF-8 text file", command, "paper", "--policy", str(policy))
+    assert line.startswith(f"python -m torch_lq {command}: policy file {str(policy)!r}")
+
+
+def test_policy_file_with_another_suffix_is_refused_naming_the_suffixes(capsys, tmp_path):
+    policy = tmp_path / "policy.txt"
+    policy.write_text(json.dumps({"K": [[0.1], [0.2], [0.3]], "Sigma": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}))
+    assert_refused(capsys, f"policy file {str(policy)!r} must end in .json or .toml", "evaluate", "paper",
+                   "--policy", str(policy))
+
+
+@pytest.mark.parametrize("K, Sigma, match", [
+    ([[0.1, 0.2, 0.3]], [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "K must have shape (n, m) = (3, 1), got (1, 3)"),
+    ([[0.1], [0.2], [0.3]], [[1, 0.5, 0], [0, 1, 0], [0, 0, 1]], "Sigma must be symmetric"),
+    ([[0.1], [0.2], [0.3]], [[1, 0, 0], [0, 1, 0], [0, 0, 0]], "Sigma must be positive definite"),
+    ([[0.1], [0.2], ["x"]], [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "K must be a real numeric array"),
+])
+def test_bad_policy_matrix_is_one_line_naming_file_and_matrix(capsys, tmp_path, K, Sigma, match):
+    policy = tmp_path / "policy.toml"
+    policy.write_text(f"K = {json.dumps(K)}\nSigma = {json.dumps(Sigma)}\n")
+    line = assert_refused(capsys, match, "evaluate", "paper", "--policy", str(policy))
+    assert f"policy file {str(policy)!r}: " in line

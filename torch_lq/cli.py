@@ -12,13 +12,11 @@ import json
 import math
 import sys
 import time
-import tomllib
-from pathlib import Path
 from typing import Any, Sequence
 
 import torch
 
-from torch_lq import errors, exact
+from torch_lq import _validation as V, errors, exact
 from torch_lq._validation import ValidationError
 from torch_lq.system import LQSystem
 
@@ -46,42 +44,27 @@ def load_system(spec: str) -> LQSystem:
 
 
 def load_policy(path: str, system: LQSystem) -> tuple[torch.Tensor, torch.Tensor]:
-    """POLICY argument: a ``.json``/``.toml`` file with ``K`` (n×m) and ``Sigma`` (n×n)."""
-    file = Path(path)
-    try:
-        text = file.read_text()
-        data = tomllib.loads(text) if file.suffix.lower() == ".toml" else json.loads(text)
-    except OSError as err:
-        raise UsageError(f"cannot read policy file {path!r}: {err.strerror}") from None
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as err:
-        raise UsageError(f"policy file {path!r} is not valid {file.suffix[1:].upper() or 'JSON'}: {err}") from None
-    if not isinstance(data, dict):
-        raise UsageError(f"policy file {path!r} must hold an object with keys K and Sigma")
+    """POLICY argument: a ``.json``/``.toml`` file with ``K`` (n×m) and ``Sigma`` (n×n, symmetric positive definite).
+
+    Read by :func:`torch_lq._validation.read_mapping` and checked by its helpers: another suffix, an
+    unreadable, binary or non-UTF-8 file, invalid JSON/TOML, a duplicate key, deep nesting, a wrong key,
+    shape or entry is a :class:`~torch_lq._validation.ValidationError` whose one line names the file.
+    """
+    data = V.read_mapping(path, what="policy file")
+    label = f"policy file {str(path)!r}"
     unknown = sorted(set(data) - {"K", "Sigma"})
     if unknown or "K" not in data or "Sigma" not in data:
-        raise UsageError(f"policy file {path!r} must have exactly the keys K and Sigma"
-                         + (f", got unknown key {unknown[0]!r}" if unknown else ""))
+        raise V.InvalidValueError(f"{label} must have exactly the keys K and Sigma"
+                                  + (f", got unknown key {unknown[0]!r}" if unknown else ""))
     n, m = system.action_dim, system.state_dim
-    K = _matrix(data["K"], (n, m), "K", path)
-    Sigma = _matrix(data["Sigma"], (n, n), "Sigma", path)
-    if not torch.allclose(Sigma, Sigma.mT, rtol=1e-8, atol=1e-12 * float(Sigma.abs().max())):
-        raise UsageError(f"Sigma in policy file {path!r} must be symmetric")
-    if not bool((torch.linalg.eigvalsh(Sigma) > 0).all()):
-        raise UsageError(f"Sigma in policy file {path!r} must be positive definite")
-    return K, Sigma
-
-
-def _matrix(value: Any, shape: tuple[int, int], name: str, path: str) -> torch.Tensor:
     try:
-        tensor = torch.as_tensor(value, dtype=torch.float64)
-    except (TypeError, ValueError, RuntimeError):
-        raise UsageError(f"{name} in policy file {path!r} must be a numeric matrix of shape {shape}") from None
-    if tuple(tensor.shape) != shape:
-        raise UsageError(f"{name} in policy file {path!r} must have shape {shape} (n={shape[0]}), "
-                         f"got {tuple(tensor.shape)}")
-    if not torch.isfinite(tensor).all():
-        raise UsageError(f"{name} in policy file {path!r} must be finite")
-    return tensor
+        K = V.real_tensor("K", data["K"], dtype=torch.float64, shape=(n, m), dims=("n", "m"))
+        Sigma = V.real_tensor("Sigma", data["Sigma"], dtype=torch.float64, shape=(n, n), dims=("n", "n"))
+        V.check_symmetric("Sigma", Sigma)
+        V.check_positive_definite("Sigma", Sigma)
+    except ValidationError as err:
+        raise type(err)(f"{label}: {err}") from None
+    return K, Sigma
 
 
 # ------------------------------------------------------------------------------------------ output
@@ -279,14 +262,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "DIR/checkpoint.pt (every few seconds, at the end and on Ctrl-C)")
     p.add_argument("--resume", metavar="DIR", help="continue the run checkpointed in DIR (same settings)")
     p.add_argument("--rollouts", type=_positive_int, help="sbrpg: perturbations M per iteration")
-    p.add_argument("--horizon", type=_positive_int, help="sbrpg: rollout length l")
+    p.add_argument("--horizon", type=_positive_int,
+                   help="sbrpg, ce, lspi: rollout length l, steps per trajectory (sbrpg: default from γ; ce, lspi: 20)")
     p.add_argument("--radius", type=_positive_float, help="sbrpg: smoothing radius r (r₁ = r₂)")
     p.add_argument("--estimator", choices=["one_point", "two_point"], help="sbrpg: default two_point")
     p.add_argument("--pullback", choices=["cholesky", "paper"], help="sbrpg: Σ pull-back, default cholesky")
     p.add_argument("--paper-settings", action="store_true",
                    help="sbrpg: the paper's algorithm (one-point, ½L⁻¹ĝ pull-back, fixed η = 0.01, no averaging)")
     p.add_argument("--budget", type=_positive_int,
-                   help="sbrpg: hard cap on environment steps (default 1000000)")
+                   help="sbrpg, ce, lspi: hard cap on environment steps (default sbrpg, lspi: 1000000; ce: 100000)")
     from torch_lq.sweep.cli import add_sweep_commands  # sweep GRID, sweep-report DIR
     add_sweep_commands(sub)
     return parser
