@@ -268,7 +268,7 @@ def run_sbrpg(system: LQSystem, args: Args, seed: int, optimum: exact.RiccatiSol
     result = train_sbrpg(system, budget=args.sbrpg_budget, seed=seed, Sigma0=Sigma0, logger=logger, optimum=optimum)
     return [dict(iteration=row["iteration"], env_steps=row["env_steps"], cost=row["cost"],
                  gap=row["cost"] - optimum.cost, rel_gap=(row["cost"] - optimum.cost) / abs(optimum.cost),
-                 K_error=math.sqrt(row["K_error"]), Sigma_error=math.sqrt(row["Sigma_error"]))
+                 K_error=row["K_error"], Sigma_error=row["Sigma_error"])
             for row in result.history]
 
 
@@ -351,8 +351,8 @@ def main(argv=None) -> dict[str, list[list[dict]]]:
         finals = [rows[-1] for rows in seeds]
         print(f"{method:>10}: final gap median {np.median([r['gap'] for r in finals]):.3e} "
               f"(seeds: {', '.join(format(r['gap'], '.2e') for r in finals)}), "
-              f"‖K − K*‖ median {np.median([r['K_error'] for r in finals]):.2e}, "
-              f"‖Σ − Σ*‖ median {np.median([r['Sigma_error'] for r in finals]):.2e}, "
+              f"‖K − K*‖²_F median {np.median([r['K_error'] for r in finals]):.2e}, "
+              f"‖Σ − Σ*‖²_F median {np.median([r['Sigma_error'] for r in finals]):.2e}, "
               f"{finals[0]['env_steps']:,} env steps per run, {wall[method]:.1f} s")
     print(f"wrote {out / 'gap.png'} and {out / 'gap.csv'} in {time.perf_counter() - start:.0f} s")
     return runs

@@ -76,8 +76,9 @@ class TestExactNumbers:
         assert row["gap"] == pytest.approx(f - optimum.cost, rel=1e-10)
         assert row["gap"] > 0
         assert row["rel_gap"] == pytest.approx((f - optimum.cost) / abs(optimum.cost), rel=1e-10)
-        assert row["K_error"] == pytest.approx(float(torch.linalg.matrix_norm(K - optimum.K)), rel=1e-12)
-        assert row["Sigma_error"] == pytest.approx(float(torch.linalg.matrix_norm(Sigma - optimum.Sigma)), rel=1e-10)
+        assert row["K_error"] == pytest.approx(float(torch.linalg.matrix_norm(K - optimum.K)) ** 2, rel=1e-12)
+        assert row["Sigma_error"] == pytest.approx(float(torch.linalg.matrix_norm(Sigma - optimum.Sigma)) ** 2,
+                                                   rel=1e-10)
         assert row["truncated_cost"] == pytest.approx(float(exact.truncated_cost(system, K, Sigma, row["horizon"])),
                                                       rel=1e-12)
         assert row["admissible"] and row["spectral_radius"] < 1
@@ -231,13 +232,35 @@ class TestHook:
         step, value = (tmp_path / "hook" / "scalars" / "eval" / "gap.csv").read_text().strip().split(",")
         assert int(step) == 42 and float(value) == pytest.approx(row["gap"], rel=1e-12)
 
-    @pytest.mark.parametrize("kwargs, match", [
-        (dict(every=0), "every"), (dict(rollouts=1), "rollouts"), (dict(horizon=0), "horizon"),
-        (dict(every=True), "every"),
+    @pytest.mark.parametrize("kwargs, error, match", [
+        (dict(every=0), ValueError, "every must be a positive integer, got 0"),
+        (dict(rollouts=1), ValueError, "rollouts must be an integer ≥ 2, got 1"),
+        (dict(horizon=0), ValueError, "horizon must be a positive integer, got 0"),
+        (dict(every=True), TypeError, "every must be a positive integer, got bool True"),
+        (dict(horizon=2.0), TypeError, "horizon must be a positive integer, got float 2.0"),
+        (dict(seed=-1), ValueError, r"seed must be an integer in \[0, 2\*\*63\), got -1"),
+        (dict(seed=None), TypeError, "seed must be an integer"),
     ])
-    def test_bad_arguments(self, paper_system, kwargs, match):
-        with pytest.raises(ValueError, match=match):
+    def test_bad_arguments(self, paper_system, kwargs, error, match):
+        with pytest.raises(error, match=match):
             ExactEvaluator(paper_system, **kwargs)
+
+    def test_undiscounted_system_needs_an_explicit_horizon(self):
+        undiscounted = LQSystem(A=[[0.5]], B=[[1.0]], Q=[[1.0]], R=[[1.0]], gamma=1.0)
+        with pytest.raises(ValueError, match="horizon must be given when gamma = 1"):
+            ExactEvaluator(undiscounted, rollouts=16)
+
+    def test_history_errors_have_the_training_rows_definition(self, paper_system):
+        """One schema (issue 11 §6): K_error and Sigma_error are ‖·‖²_F in evaluation and training rows alike."""
+        from torch_lq.trainers.common import progress_row
+
+        K, Sigma = _policy_for(paper_system, 2)
+        optimum = exact.solve_riccati(paper_system)
+        training = progress_row(paper_system, optimum, K, Sigma, iteration=0)
+        evaluation = exact_metrics(paper_system, K, Sigma, optimum)
+        assert evaluation["K_error"] == pytest.approx(training["K_error"], rel=1e-14)
+        assert evaluation["Sigma_error"] == pytest.approx(training["Sigma_error"], rel=1e-14)
+        assert training["K_error"] > 0 and training["Sigma_error"] > 0
 
     def test_system_type(self):
         with pytest.raises(TypeError, match="LQSystem"):

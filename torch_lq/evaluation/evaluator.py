@@ -5,9 +5,10 @@ linear policy u ~ N(−Kx, Σ) and the optimum f* (Riccati).  :class:`ExactEvalu
 a training loop calls every k iterations: it reads the agent's current (K, Σ) and reports
 
 - ``cost`` = f(K, Σ) = tr(P_K X0) + q_{K,Σ} (:func:`torch_lq.exact.cost`; +inf if K is not
-  admissible), ``gap`` = f − f*, ``rel_gap`` = (f − f*)/|f*|, ``K_error`` = ‖K − K*‖_F,
-  ``Sigma_error`` = ‖Σ − Σ*‖_F, ``admissible`` and ``spectral_radius`` = ρ(γ𝓛_K): exact
-  numbers, no Monte Carlo;
+  admissible), ``gap`` = f − f*, ``rel_gap`` = (f − f*)/|f*|, ``K_error`` = ‖K − K*‖²_F,
+  ``Sigma_error`` = ‖Σ − Σ*‖²_F (squared Frobenius distances, as in the training history rows of
+  :data:`torch_lq.trainers.common.HISTORY_COLUMNS`), ``admissible`` and ``spectral_radius`` =
+  ρ(γ𝓛_K): exact numbers, no Monte Carlo;
 - for comparison, the agent's own Monte Carlo estimates from ``rollouts`` trajectories of
   ``horizon`` steps in :class:`~torch_lq.envs.LQEnv`, driven by the agent's actor itself (not
   by a policy rebuilt from (K, Σ), so an error in reading (K, Σ) shows up as a disagreement):
@@ -39,7 +40,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torch_lq import exact
+from torch_lq import _validation as V, exact
 from torch_lq.envs import LQEnv
 from torch_lq.evaluation.returns import discounted_cost
 from torch_lq.modules import GaussianLinearPolicy
@@ -50,6 +51,12 @@ __all__ = ["EVALUATION_COLUMNS", "ExactEvaluator", "exact_metrics", "linear_gaus
 #: The keys of every evaluation row, in order.
 EVALUATION_COLUMNS = ("iteration", "env_steps", "cost", "gap", "rel_gap", "K_error", "Sigma_error", "admissible",
                       "spectral_radius", "truncated_cost", "mc_cost", "mc_cost_se", "mc_return", "horizon")
+
+#: The default Monte Carlo horizon is the smallest l with γ^l ≤ this.  The Monte Carlo numbers are compared
+#: with the exact l-step cost f^(l), so l sets no bias, only how much of f the comparison covers (the tail
+#: f − f^(l) is γ^l times the cost from the state distribution at step l).  SB-RPG's rule,
+#: trainers.sbrpg.HORIZON_TOLERANCE = 2⁻¹², serves another purpose: there l biases the gradient estimate.
+HORIZON_TOLERANCE = 1e-6
 
 #: Relative tolerance of the linearity checks in :func:`linear_gaussian_parameters`, in units of eps(dtype).
 _LINEARITY_EPS = 1e4
@@ -164,15 +171,17 @@ def exact_metrics(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor,
     """The exact part of an evaluation row: cost, gap, rel_gap, K_error, Sigma_error, admissible, spectral_radius.
 
     ``cost`` is :func:`torch_lq.exact.cost` (+inf where K is not admissible, then ``gap`` and
-    ``rel_gap`` are +inf too); errors are Frobenius norms (not squared).
+    ``rel_gap`` are +inf too); ``K_error`` = ‖K − K*‖²_F and ``Sigma_error`` = ‖Σ − Σ*‖²_F are squared
+    Frobenius distances, the definition of the training history rows
+    (:func:`torch_lq.trainers.common.progress_row`).
     """
     with torch.no_grad():
         f = float(exact.cost(system, K, Sigma))
         gap = f - optimum.cost
         rel = gap / abs(optimum.cost) if optimum.cost != 0 else (math.inf if gap > 0 else 0.0)
         return dict(cost=f, gap=gap, rel_gap=rel,
-                    K_error=float(torch.linalg.matrix_norm(K - optimum.K)),
-                    Sigma_error=float(torch.linalg.matrix_norm(Sigma - optimum.Sigma)),
+                    K_error=float(((K - optimum.K) ** 2).sum()),
+                    Sigma_error=float(((Sigma - optimum.Sigma) ** 2).sum()),
                     admissible=bool(exact.is_admissible(system, K)),
                     spectral_radius=float(exact.spectral_radius(system, K)))
 
@@ -182,7 +191,7 @@ def _finite_or(value: float, fallback: float) -> float:
 
 
 class ExactEvaluator:
-    """An evaluation hook: exact f(K, Σ), f − f*, ‖K − K*‖_F, ‖Σ − Σ*‖_F and a Monte Carlo return.
+    """An evaluation hook: exact f(K, Σ), f − f*, ‖K − K*‖²_F, ‖Σ − Σ*‖²_F and a Monte Carlo return.
 
     Call it in the training loop, ``row = evaluator(actor, iteration=i, env_steps=frames)``;
     it evaluates when ``iteration % every == 0`` (or ``force=True``) and returns the row (a
@@ -195,7 +204,8 @@ class ExactEvaluator:
         system: the LQ system the agent is trained on.
         every: evaluate every ``every`` iterations.
         rollouts: number of Monte Carlo trajectories (≥ 2).
-        horizon: their length l (default: the smallest l with γ^l ≤ 1e-6).
+        horizon: their length l (default: the smallest l with γ^l ≤ :data:`HORIZON_TOLERANCE`; to be
+            given when γ = 1).
         seed: seed of the evaluation environment, re-applied at every evaluation (the same
             x0 and noise each time, so successive Monte Carlo numbers differ only through the
             policy).  An actor that draws its own noise (a ``ProbabilisticActor`` ignores the
@@ -213,13 +223,14 @@ class ExactEvaluator:
                  in_key="observation", dtype: torch.dtype | None = None) -> None:
         if not isinstance(system, LQSystem):
             raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
-        for name, value, low in (("every", every, 1), ("rollouts", rollouts, 2)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+        every, rollouts = V.check_int("every", every), V.check_int("rollouts", rollouts, low=2)
+        seed = V.check_seed("seed", seed)
         if horizon is None:
-            horizon = max(1, math.ceil(math.log(1e-6) / math.log(system.gamma)))
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+            if system.gamma == 1:
+                raise V.InvalidValueError("horizon must be given when gamma = 1 (the default is the smallest l with "
+                                          f"γ^l ≤ {HORIZON_TOLERANCE:g}, which does not exist without discounting)")
+            horizon = max(1, math.ceil(math.log(HORIZON_TOLERANCE) / math.log(system.gamma)))
+        horizon = V.check_int("horizon", horizon)
         self.system, self.every, self.rollouts, self.horizon, self.seed = system, every, rollouts, horizon, seed
         self.optimum = exact.solve_riccati(system) if optimum is None else optimum
         self.logger, self.in_key = logger, in_key
