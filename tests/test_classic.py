@@ -25,6 +25,7 @@ from torch_lq import exact
 from torch_lq.collectors.deterministic import DeterministicRollouts
 from torch_lq.envs import LQEnv
 from torch_lq.errors import DivergedRolloutError
+from torch_lq.evaluation.returns import monte_carlo_cost
 from torch_lq.modules import LinearPolicy
 from torch_lq.objectives.zeroth_order import block_size, two_point_gradient
 from torch_lq.system import LQSystem
@@ -261,6 +262,12 @@ class TestMonteCarlo:
         se = float(costs.std() / math.sqrt(N))
         assert abs(float(costs.mean()) - exact_T) < 5 * se
         assert torch.equal(td["action"], td["loc"])
+
+    def test_monte_carlo_cost_with_zero_sigma(self, two_state):
+        system = _gravell(two_state)
+        K, T = exact.solve_riccati(system).K, 40
+        mean, se = monte_carlo_cost(system, K, [[0.0]], rollouts=20_000, steps=T, seed=3)
+        assert abs(mean - float(exact.cost(system, K, _zero_sigma(system), horizon=T))) < 5 * se
 
     @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
     def test_deterministic_rollouts_per_rollout_gains(self, network, dtype):

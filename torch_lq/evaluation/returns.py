@@ -15,7 +15,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torch_lq import _validation as V
 from torch_lq.envs import LQEnv
-from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy, LinearPolicy
 from torch_lq.system import LQSystem
 
 __all__ = ["discounted_cost", "monte_carlo_cost", "chunk_size", "MAX_ENV_STEPS", "MAX_STEPS", "CHUNK_BYTES"]
@@ -108,7 +108,8 @@ def _chunk_costs(env: LQEnv, policy: GaussianLinearPolicy, steps: int, gamma: fl
 
 def monte_carlo_cost(system: LQSystem, K, Sigma, *, rollouts: int, steps: int, seed: int,
                      device=None) -> tuple[float, float]:
-    """Mean and standard error of the discounted ``steps``-step cost (τ·log π included) of π_{K,Σ}.
+    """Mean and standard error of the discounted ``steps``-step cost (τ·log π included) of π_{K,Σ}
+    (with τ = 0 and Σ = 0: of the deterministic policy u = −Kx, :class:`LinearPolicy`).
 
     The estimate targets ``exact.truncated_cost(system, K, Sigma, steps)`` (docs/theory.md §4).
     Trajectories are simulated through :class:`LQEnv` and :class:`GaussianLinearPolicy` step by step
@@ -135,13 +136,16 @@ def monte_carlo_cost(system: LQSystem, K, Sigma, *, rollouts: int, steps: int, s
     seed = V.check_seed("seed", seed)
     _check_size(rollouts, steps)
     size = chunk_size(system, rollouts)
+    # Σ = 0 with τ = 0: the deterministic policy u = −Kx (docs/theory.md §11)
+    deterministic = system.tau == 0 and not bool(torch.as_tensor(Sigma).ne(0).any())
     sizes = [size] * (rollouts // size) + ([rollouts % size] if rollouts % size else [])
     seeds = [seed] + torch.randint(0, V.SEED_LIMIT - 1, (len(sizes) - 1,),
                                    generator=torch.Generator().manual_seed(seed)).tolist()
     count, mean, m2, diverged = 0, 0.0, 0.0, 0
     for chunk, chunk_seed in zip(sizes, seeds):
         env = LQEnv(system, batch_size=(chunk,), seed=chunk_seed, device=device)
-        policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=env.dtype, device=env.device)
+        policy = LinearPolicy(K=K, dtype=env.dtype, device=env.device) if deterministic else \
+            GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=env.dtype, device=env.device)
         if policy.K.ndim != 2:
             raise V.InvalidValueError(f"K must be a single gain of shape (n, m), got {tuple(policy.K.shape)}")
         with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
