@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from torch_lq import exact
-from torch_lq.modules.cholesky import cholesky_gradient
 from torch_lq.objectives import RPGLoss
 from torch_lq.errors import LineSearchError, NonPositiveDefiniteError
 from torch_lq.optim import PolicyOptimizer
@@ -64,24 +63,12 @@ class TestStep:
         _set_grads(ref_policy, grad_K, G)
         torch.testing.assert_close((K_half, Sigma_half), ref.propose(1.0), rtol=1e-14, atol=1e-15)
 
-    def test_cholesky_gradient_input(self):
-        """An estimate of ∇_L f (what SB-RPG has) gives the same step as the Σ-gradient it came from."""
-        Sigma0, G = _spd(3), 0.1 * _sym(3)
-        policy = GaussianLinearPolicy(K=torch.zeros(3, 2), Sigma=Sigma0)
-        opt = PolicyOptimizer(policy, lr_K=0.1, lr_Sigma=0.3)
-        opt.set_cholesky_gradient(cholesky_gradient(G, policy.scale_tril.detach()))
-        torch.testing.assert_close(opt.sigma_gradient(), G, rtol=1e-12, atol=1e-13)
-        opt.step()
-        torch.testing.assert_close(policy.Sigma.detach(), Sigma0 - 0.3 * Sigma0 @ G @ Sigma0, rtol=1e-12, atol=1e-13)
-        with pytest.raises(ValueError, match="grad_L"):
-            opt.set_cholesky_gradient(torch.zeros(2, 2, dtype=F64))
-
     def test_paper_pullback_option(self):
         """pullback="paper": G = ½L⁻¹∇_L f; for diagonal L it halves G's off-diagonal (docs/theory.md §7.3)."""
         G = 0.1 * _sym(3)
         policy = GaussianLinearPolicy(K=torch.zeros(3, 1), Sigma=torch.eye(3))
         opt = PolicyOptimizer(policy, lr_K=0.1, lr_Sigma=0.3, pullback="paper")
-        opt.set_cholesky_gradient(cholesky_gradient(G, torch.eye(3, dtype=F64)))
+        _set_grads(policy, torch.zeros(3, 1, dtype=F64), G)              # L_raw.grad from ∇_L f = tril(2 G L)
         torch.testing.assert_close(opt.sigma_gradient(), G.tril(), rtol=1e-14, atol=1e-15)   # ½ L⁻¹ tril(2G L)
         opt.step()
         halved = G - 0.5 * (G.tril(-1) + G.triu(1))              # sym(tril G): off-diagonal halved
@@ -135,10 +122,32 @@ class TestFailure:
             opt.step()
         assert all(torch.equal(a, b) for a, b in zip(before, _snapshot(policy)))
 
-    @pytest.mark.parametrize("bad", [-0.1, math.inf, math.nan, "0.5", True])
-    def test_bad_step_size(self, bad):
-        with pytest.raises(ValueError, match="lr_Sigma"):
+    @pytest.mark.parametrize("bad, error, match", [
+        (-0.1, ValueError, "lr_Sigma must be a finite number ≥ 0, got -0.1"),
+        (math.inf, ValueError, "lr_Sigma must be finite, got inf"),
+        (math.nan, ValueError, "lr_Sigma must be finite, got nan"),
+        ("0.5", TypeError, "lr_Sigma must be a real number, got str '0.5'"),
+        (True, TypeError, "lr_Sigma must be a real number, got bool True"),
+    ])
+    def test_bad_step_size(self, bad, error, match):
+        with pytest.raises(error, match=match):
             PolicyOptimizer(GaussianLinearPolicy(2, 1), lr_K=0.1, lr_Sigma=bad)
+        opt = PolicyOptimizer(GaussianLinearPolicy(2, 1), lr_K=0.1, lr_Sigma=0.1)
+        with pytest.raises(error, match=match.replace("lr_Sigma", "lr_K")):
+            opt.lr_K = bad
+
+    @pytest.mark.parametrize("kwargs, match", [
+        (dict(shrink=1.0), r"shrink must be a finite number in \(0, 1\), got 1.0"),
+        (dict(armijo=0.0), r"armijo must be a finite number in \(0, 1\), got 0.0"),
+        (dict(max_trials=0), "max_trials must be a positive integer, got 0"),
+    ])
+    def test_bad_line_search_settings(self, kwargs, match):
+        policy = GaussianLinearPolicy(2, 1)
+        opt = PolicyOptimizer(policy, lr_K=0.1, lr_Sigma=0.1)
+        before = _snapshot(policy)
+        with pytest.raises(ValueError, match=match):
+            opt.line_search_step(lambda K, S: 0.0, cost0=1.0, slope=1.0, **kwargs)
+        assert all(torch.equal(a, b) for a, b in zip(before, _snapshot(policy)))
 
     def test_bad_policy(self):
         with pytest.raises(TypeError, match="GaussianLinearPolicy"):

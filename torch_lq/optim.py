@@ -21,6 +21,7 @@ from typing import Callable
 
 import torch
 
+from torch_lq import _validation as V
 from torch_lq.errors import LineSearchError, NonPositiveDefiniteError
 from torch_lq.modules.cholesky import paper_sigma_gradient, raw_to_cholesky_gradient, sigma_gradient
 from torch_lq.modules.policy import GaussianLinearPolicy
@@ -46,9 +47,8 @@ _PULLBACKS = {"cholesky": sigma_gradient, "paper": paper_sigma_gradient}
 
 
 def _check_lr(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
-        raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
-    return float(value)
+    """A step size (or step scale): a finite number ≥ 0, as a float."""
+    return V.check_number(name, value, low=0.0)
 
 
 class PolicyOptimizer(torch.optim.Optimizer):
@@ -63,8 +63,7 @@ class PolicyOptimizer(torch.optim.Optimizer):
         Σ' = sym(Σ − η₂ Σ G Σ),   L_raw ← cholesky_to_raw(cholesky(Σ'))
 
     A parameter whose ``.grad`` is None is left alone.  Population dims [*pop] are handled
-    elementwise.  A caller holding an estimate of ∇_L f (SB-RPG) stores it with
-    :meth:`set_cholesky_gradient`.  ``pullback="paper"`` replaces the exact inverse by the paper's
+    elementwise.  ``pullback="paper"`` replaces the exact inverse by the paper's
     G = ½ L⁻¹ ∇_L f (not symmetric; Σ' is symmetrised), kept to show its error (docs/theory.md §7.3).
 
     Two parameter groups, ``param_groups[0]`` = {K, ``lr`` = η₁, ``role`` = "K"} and
@@ -144,20 +143,6 @@ class PolicyOptimizer(torch.optim.Optimizer):
         return _PULLBACKS[self.param_groups[1]["pullback"]](L, raw_to_cholesky_gradient(L, grad))
 
     @torch.no_grad()
-    def set_cholesky_gradient(self, grad_L: torch.Tensor) -> None:
-        """Store a gradient with respect to L (lower triangular) as ``L_raw.grad``.
-
-        The inverse of :func:`~torch_lq.modules.cholesky.raw_to_cholesky_gradient`: the strictly lower
-        triangle is kept and the diagonal multiplied by L_ii (∂L_ii/∂L_raw,ii = L_ii).
-        """
-        L_raw = self._L_raw
-        if grad_L.shape != L_raw.shape:
-            raise ValueError(f"grad_L must have the shape of L_raw, {tuple(L_raw.shape)}, got {tuple(grad_L.shape)}")
-        L_diag = GaussianLinearPolicy.raw_to_cholesky(L_raw).diagonal(dim1=-2, dim2=-1)
-        grad = grad_L.tril(-1) + torch.diag_embed(grad_L.diagonal(dim1=-2, dim2=-1) * L_diag)
-        L_raw.grad = grad.to(dtype=L_raw.dtype, device=L_raw.device)
-
-    @torch.no_grad()
     def propose(self, scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
         """(K', Σ') of a step with step sizes η₁·scale, η₂·scale, without writing anything.
 
@@ -231,8 +216,9 @@ class PolicyOptimizer(torch.optim.Optimizer):
         Raises:
             LineSearchError: no trial was accepted within ``max_trials`` (parameters untouched).
         """
-        if not 0 < shrink < 1:
-            raise ValueError(f"shrink must lie in (0, 1), got {shrink!r}")
+        V.check_number("armijo", armijo, low=0.0, high=1.0, low_open=True, high_open=True)
+        shrink = V.check_number("shrink", shrink, low=0.0, high=1.0, low_open=True, high_open=True)
+        max_trials = V.check_int("max_trials", max_trials)
         tol = 8 * torch.finfo(self._K.dtype).eps * abs(cost0)
         scale, rejected = 1.0, 0
         for _ in range(max_trials):
