@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from torch_lq import exact
+from torch_lq.modules.cholesky import cholesky_gradient, sigma_gradient
 from torch_lq.objectives import RPGLoss
 from torch_lq.errors import LineSearchError, NonPositiveDefiniteError
 from torch_lq.optim import PolicyOptimizer
@@ -62,6 +63,14 @@ class TestStep:
         ref = PolicyOptimizer(ref_policy, lr_K=0.2, lr_Sigma=0.3)
         _set_grads(ref_policy, grad_K, G)
         torch.testing.assert_close((K_half, Sigma_half), ref.propose(1.0), rtol=1e-14, atol=1e-15)
+
+    def test_cholesky_chain_rule_and_its_inverse(self):
+        """cholesky_gradient(G, L) is autograd's ∇_L ⟨G, LLᵀ⟩ on the lower triangle; sigma_gradient inverts it."""
+        G, L = 0.1 * _sym(3), torch.linalg.cholesky(_spd(3)).requires_grad_()
+        (grad_L,) = torch.autograd.grad((G * (L @ L.mT)).sum(), L)
+        L = L.detach()
+        torch.testing.assert_close(cholesky_gradient(G, L), grad_L.tril(), rtol=1e-13, atol=1e-15)
+        torch.testing.assert_close(sigma_gradient(L, cholesky_gradient(G, L)), G, rtol=1e-12, atol=1e-14)
 
     def test_paper_pullback_option(self):
         """pullback="paper": G = ½L⁻¹∇_L f; for diagonal L it halves G's off-diagonal (docs/theory.md §7.3)."""
