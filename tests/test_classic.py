@@ -360,3 +360,34 @@ class TestUndiscountedRiccati:
         g = exact.gradient_K(system, sol.K, _zero_sigma(system))
         assert float(g.norm()) < 1e-9 * float(exact.gradient_K(system, 0 * sol.K, _zero_sigma(system)).norm())
         assert sol.cost == pytest.approx(float(exact.cost(system, sol.K, _zero_sigma(system))), rel=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+class TestCLIPolicyFiles:
+    """``evaluate`` with a policy file that omits Sigma or gives zeros (τ = 0), on a γ = 1 system file."""
+
+    def _run(self, capsys, *argv):
+        from torch_lq.cli import main
+        code = main([*argv, "--json"])
+        captured = capsys.readouterr()
+        return code, captured
+
+    def test_sigma_omitted_or_zero(self, tmp_path, capsys, two_state):
+        system = _gravell(two_state)
+        system_path = tmp_path / "peer.json"
+        system.save(system_path)
+        K = exact.solve_riccati(system).K
+        expected = float(exact.cost(system, K, _zero_sigma(system)))
+        for policy in ({"K": K.tolist()}, {"K": K.tolist(), "Sigma": [[0.0]]}):
+            path = tmp_path / "policy.json"
+            path.write_text(json.dumps(policy))
+            code, out = self._run(capsys, "evaluate", str(system_path), "--policy", str(path))
+            assert code == 0, out.err
+            result = json.loads(out.out)
+            assert result["cost"] == pytest.approx(expected, rel=1e-12) and result["grad_Sigma"] is None
+
+    def test_sigma_required_with_entropy(self, tmp_path, capsys):
+        path = tmp_path / "policy.json"
+        path.write_text(json.dumps({"K": [[0.0], [0.0], [0.0]]}))
+        code, out = self._run(capsys, "evaluate", "paper", "--policy", str(path))
+        assert code == 2 and "Sigma may be omitted only when tau = 0" in out.err

@@ -46,6 +46,9 @@ def load_system(spec: str) -> LQSystem:
 def load_policy(path: str, system: LQSystem) -> tuple[torch.Tensor, torch.Tensor]:
     """POLICY argument: a ``.json``/``.toml`` file with ``K`` (n×m) and ``Sigma`` (n×n, symmetric positive definite).
 
+    With τ = 0, ``Sigma`` may be omitted (the deterministic policy u = −Kx, Σ = 0) or positive
+    semidefinite, zero included (docs/theory.md §11).
+
     Read by :func:`torch_lq._validation.read_mapping` and checked by its helpers: another suffix, an
     unreadable, binary or non-UTF-8 file, invalid JSON/TOML, a duplicate key, deep nesting, a wrong key,
     shape or entry is a :class:`~torch_lq._validation.ValidationError` whose one line names the file.
@@ -53,15 +56,20 @@ def load_policy(path: str, system: LQSystem) -> tuple[torch.Tensor, torch.Tensor
     data = V.read_mapping(path, what="policy file")
     label = f"policy file {str(path)!r}"
     unknown = sorted(set(data) - {"K", "Sigma"})
-    if unknown or "K" not in data or "Sigma" not in data:
-        raise V.InvalidValueError(f"{label} must have exactly the keys K and Sigma"
+    if unknown or "K" not in data or ("Sigma" not in data and system.tau > 0):
+        raise V.InvalidValueError(f"{label} must have the keys K and Sigma (Sigma may be omitted only when tau = 0)"
                                   + (f", got unknown key {unknown[0]!r}" if unknown else ""))
     n, m = system.action_dim, system.state_dim
     try:
         K = V.real_tensor("K", data["K"], dtype=torch.float64, shape=(n, m), dims=("n", "m"))
+        if "Sigma" not in data:
+            return K, torch.zeros(n, n, dtype=torch.float64)
         Sigma = V.real_tensor("Sigma", data["Sigma"], dtype=torch.float64, shape=(n, n), dims=("n", "n"))
         V.check_symmetric("Sigma", Sigma)
-        V.check_positive_definite("Sigma", Sigma)
+        if system.tau > 0:
+            V.check_positive_definite("Sigma", Sigma, reason="tau > 0")
+        else:
+            V.check_positive_semidefinite("Sigma", Sigma)
     except ValidationError as err:
         raise type(err)(f"{label}: {err}") from None
     return K, Sigma
@@ -105,8 +113,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> dict:
     if rho >= 1:
         return dict(stable=False, spectral_radius=rho, cost=None, P=None, S=None, grad_K=None, grad_Sigma=None)
     ev = exact.evaluate_policy(system, K, Sigma)
+    # at γ = 1 the cost is finite only at Σ = 0, where it has no Σ-gradient (docs/theory.md §11)
     return dict(stable=True, spectral_radius=rho, cost=float(ev.cost), P=ev.P, S=ev.S, grad_K=ev.grad_K,
-                grad_Sigma=ev.grad_Sigma)
+                grad_Sigma=None if system.gamma == 1 else ev.grad_Sigma)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> dict:
