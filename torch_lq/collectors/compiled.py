@@ -21,8 +21,9 @@ i the same x₀ and the same draws (the two-point layout of
 
 Precision: float64 (the default of the library) or float32.  Compiled and eager agree to about
 1e-15 relative in float64 (the compiler reorders sums); in float32 the rollout itself carries
-about 1e-6 relative error in f̂ on the paper's system (measured against float64: median 4e-7, max
-4e-6 over 4096 rollouts of l = 12; ``tests/test_compiled.py`` states the tolerance it checks).
+about 1e-7 relative error in f̂ on the paper's system (measured against float64 on the same draws at
+the optimal policy: median 1.4e-7, max 5.5e-7 over 4096 rollouts of l = 12; the mean over them
+agrees to 9e-8; ``tests/test_compiled.py`` checks 1e-5).
 That is far below the estimators' own noise, but it sets a floor on the accuracy a learner can
 reach: f̂-differences of antithetic pairs are computed from costs carrying ~1e-7·f̂ rounding.
 """
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import torch
 
@@ -156,7 +158,9 @@ class RolloutKernel:
         first = self.compile_seconds is None
         start = time.perf_counter()
         try:
-            out = self._compiled(*args)
+            with warnings.catch_warnings():      # torch's own deprecation notices while compiling are not ours
+                warnings.simplefilter("ignore", DeprecationWarning)
+                out = self._compiled(*args)
         except Exception as err:             # noqa: BLE001 -- any compiler failure; re-raised unless automatic
             if self.mode is True:
                 raise

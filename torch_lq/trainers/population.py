@@ -188,11 +188,15 @@ class PopulationSBRPGTrainer:
                 cache[key] = SBRPGTrainer(system, budget=budget, **dict(zip(PER_LEARNER, values)), **settings).settings
             out.append((values, cache[key]))
         base = dict(out[0][1])
-        if base["control_variates"] not in (False, True):
-            raise ValueError(f"control_variates={base['control_variates']!r} is not available in the population "
-                             f"trainer (only the noise control variates or none); use train_sbrpg for it")
+        # SBRPGTrainer.settings keeps bool(control_variates); the mode is read from the argument itself
+        mode = settings.get("control_variates", DEFAULTS["control_variates"])
+        modes = {None: base["estimator"] == "two_point", False: False, True: True, "none": False, "noise": True}
+        if not any(mode is key or (isinstance(mode, str) and mode == key) for key in modes):
+            raise ValueError(f"control_variates={mode!r} is not available in the population trainer (only the "
+                             f"noise control variates, True/'noise', or none, False/'none'); use train_sbrpg for it")
+        base["control_variates"] = modes[mode]
         if base["control_variates"] and base["estimator"] != "two_point":
-            raise ValueError("control_variates need estimator='two_point'")
+            raise ValueError("control_variates need estimator='two_point' (antithetic pairs on common random numbers)")
         known = {"budget", "rollouts", "horizon", "estimator", "pullback", "radius", "step_rule", "lr_K", "lr_Sigma",
                  "decay", "decay_start", "averaging", "curvature_ema", "probe_rollouts", "max_increase",
                  "max_retries", "control_variates", "divergence_factor"}
