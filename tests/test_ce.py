@@ -100,11 +100,16 @@ def test_plan_splits_large_budgets_into_calls():
     assert calls > 1 and b <= ce.MAX_BATCH and b * calls * steps <= 10_000_000
 
 
-@pytest.mark.parametrize("kwargs, match", [(dict(budget=0), "budget"), (dict(budget=1.5), "budget"),
-                                           (dict(horizon=0), "horizon"), (dict(exploration=-1.0), "exploration"),
-                                           (dict(exploration=float("nan")), "exploration"), (dict(seed=-1), "seed")])
-def test_bad_arguments_are_refused(kwargs, match):
-    with pytest.raises((ValueError, TypeError), match=match):
+@pytest.mark.parametrize("kwargs, error, match", [
+    (dict(budget=0), ValueError, "^budget must be a positive integer, got 0$"),
+    (dict(budget=1.5), TypeError, "^budget must be a positive integer, got float 1.5$"),
+    (dict(horizon=0), ValueError, "^horizon must be a positive integer, got 0$"),
+    (dict(exploration=-1.0), ValueError, "^exploration must be a finite number > 0, got -1.0$"),
+    (dict(exploration=float("nan")), ValueError, "^exploration must be finite, got nan$"),
+    (dict(exploration="1"), TypeError, "^exploration must be a real number, got str '1'$"),
+    (dict(seed=-1), ValueError, r"^seed must be an integer in \[0, 2\*\*63\), got -1$")])
+def test_bad_arguments_are_refused(kwargs, error, match):
+    with pytest.raises(error, match=match):
         train_ce(LQSystem.paper(), **kwargs)
 
 

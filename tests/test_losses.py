@@ -74,7 +74,7 @@ class TestReduction:
 
     @pytest.mark.parametrize("loss_cls", LOSSES)
     def test_bad_reduction(self, loss_cls, paper_system):
-        with pytest.raises(ValueError, match=r"reduction must be one of \('mean', 'sum', 'none'\), got 'avg'"):
+        with pytest.raises(ValueError, match=r"^reduction must be one of 'mean', 'sum', 'none', got str 'avg'$"):
             loss_cls(GaussianLinearPolicy(3, 1), paper_system, reduction="avg")
 
 

@@ -126,13 +126,28 @@ def test_indefinite_H_uu_is_a_named_error():
         soft_improvement(torch.eye(4, dtype=torch.float64), 2, 0.0)
 
 
-@pytest.mark.parametrize("kwargs, match", [(dict(budget=0), "budget"), (dict(max_iterations=0), "max_iterations"),
-                                           (dict(tol=-1.0), "tol"), (dict(horizon=True), "horizon")])
-def test_bad_arguments_are_refused(kwargs, match):
-    with pytest.raises((ValueError, TypeError), match=match):
+@pytest.mark.parametrize("kwargs, error, match", [
+    (dict(budget=0), ValueError, "^budget must be a positive integer, got 0$"),
+    (dict(max_iterations=0), ValueError, "^max_iterations must be a positive integer, got 0$"),
+    (dict(tol=-1.0), ValueError, "^tol must be a finite number ≥ 0, got -1.0$"),
+    (dict(tol=None), TypeError, "^tol must be a real number, got NoneType None$"),
+    (dict(horizon=True), TypeError, "^horizon must be a positive integer, got bool True$")])
+def test_bad_arguments_are_refused(kwargs, error, match):
+    with pytest.raises(error, match=match):
         train_lspi(LQSystem.paper(), **kwargs)
     with pytest.raises(ValueError, match="tau"):
         train_lspi(LQSystem.paper().replace(tau=0.0), budget=1000)
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    (dict(gamma=1.0), ValueError, r"^gamma must lie in the open interval \(0, 1\), got 1.0$"),
+    (dict(tau=-0.1), ValueError, "^tau must be a finite number ≥ 0, got -0.1$"),
+    (dict(state_dim=0), ValueError, "^state_dim must be a positive integer, got 0$"),
+    (dict(chunk_size=2.0), TypeError, "^chunk_size must be a positive integer, got float 2.0$")])
+def test_lstdq_arguments_are_refused_by_name(kwargs, error, match):
+    args = dict(state_dim=3, action_dim=2, gamma=0.9, tau=0.1) | kwargs
+    with pytest.raises(error, match=match):
+        LSTDQ(args.pop("state_dim"), args.pop("action_dim"), **args)
 
 
 def test_unexciting_data_is_a_named_error():

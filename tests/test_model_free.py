@@ -82,5 +82,5 @@ def test_a_normal_run_is_not_stopped(paper_system):
 
 
 def test_K0_of_wrong_shape_blames_K0(paper_system):
-    with pytest.raises(ValueError, match=r"K0 must have shape \[3, 1\]"):
+    with pytest.raises(ValueError, match=r"^K0 must have shape \(n, m\) = \(3, 1\), got \(1, 3\)$"):
         train_sbrpg(paper_system, K0=torch.zeros(1, 3))

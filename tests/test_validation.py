@@ -113,6 +113,24 @@ class TestSeed:
             V.check_seed("seed", value)
 
 
+class TestBoolAndChoice:
+    def test_bool(self):
+        assert V.check_bool("line_search", True) is True and V.check_bool("line_search", np.False_) is False
+        for bad in (1, 0, "yes", None, torch.tensor(True)):
+            with pytest.raises(V.InvalidTypeError, match="line_search must be True or False, got"):
+                V.check_bool("line_search", bad)
+
+    def test_choice(self):
+        assert V.check_choice("pullback", "paper", ("cholesky", "paper")) == "paper"
+        assert V.check_choice("averaging", None, (None, "tail")) is None
+        with pytest.raises(V.InvalidValueError, match="pullback must be one of 'cholesky', 'paper', got str 'exact'"):
+            V.check_choice("pullback", "exact", ("cholesky", "paper"))
+        assert V.check_choice("x", np.str_("tail"), ("tail",)) == "tail"
+        for bad, choices in ((True, (1, 2)), (1, (True,)), (1.0, ("1.0",)), (np.ones(1), (1.0,))):
+            with pytest.raises(V.InvalidValueError, match="must be one of"):
+                V.check_choice("x", bad, choices)
+
+
 class TestGeneratorAndDtype:
     def test_generator(self):
         g = torch.Generator()

@@ -15,8 +15,8 @@ definiteness to max|λ(M)|, with the floors stated at :data:`SYMMETRY_RTOL` and
 
 This is a leaf module: it imports only the standard library, numpy and torch.
 
-Validators that still live elsewhere (their files were being edited when this module was
-written; each is to be migrated to the helper named after it):
+Validators that still live elsewhere (their files were being edited when the others were migrated;
+each is to be migrated to the helper named after it):
 
 - ``trainers/sbrpg.py``: ``_check_int`` → :func:`check_int`; ``_check_number`` → :func:`check_number`
   (``allow_zero=False`` is ``low_open=True``).
@@ -29,11 +29,6 @@ written; each is to be migrated to the helper named after it):
   → :func:`check_float_dtype`; its ``seed`` → :func:`check_seed` (None keeps meaning "fresh seed" there).
 - ``modules/policy.py`` ``_as_real_tensor`` → :func:`real_tensor`; ``_checked_cholesky`` →
   :func:`check_symmetric` and :func:`check_positive_definite`, then the factorisation.
-- ``evaluation/evaluator.py`` (every, rollouts, horizon) → :func:`check_int`; its seed → :func:`check_seed`.
-- ``trainers/rpg.py`` (iterations ≥ 0) → :func:`check_int` with ``low=0``.
-- ``optim.py`` ``_check_lr`` → :func:`check_number` with ``low=0``.
-- ``cli.py`` ``load_policy`` → :func:`read_mapping`, :func:`real_tensor`, :func:`check_symmetric`,
-  :func:`check_positive_definite`; its γ-range and dtype checks → :func:`check_gamma`, :func:`check_float_dtype`.
 """
 from __future__ import annotations
 
@@ -48,7 +43,8 @@ import numpy as np
 import torch
 
 __all__ = ["ValidationError", "InvalidTypeError", "InvalidValueError", "SEED_LIMIT", "SYMMETRY_RTOL", "MAX_FILE_DEPTH",
-           "check_int", "check_number", "check_gamma", "check_seed", "check_generator", "check_float_dtype",
+           "check_int", "check_number", "check_gamma", "check_seed", "check_generator", "check_bool", "check_choice",
+           "check_float_dtype",
            "real_tensor", "check_shape", "check_symmetric", "definiteness_floor", "check_positive_semidefinite",
            "check_positive_definite", "read_mapping"]
 
@@ -166,6 +162,24 @@ def check_generator(name: str, value: Any, *, device: torch.device | str = "cpu"
     if value.device.type != torch.device(device).type:
         raise InvalidValueError(f"{name} must be a torch.Generator on {torch.device(device).type}, "
                                 f"got one on {value.device}")
+    return value
+
+
+def check_bool(name: str, value: Any) -> bool:
+    """``value`` as a Python bool (True/False or a numpy bool; 0/1 and other truthy values refused)."""
+    if not _is_bool(value):
+        raise InvalidTypeError(f"{name} must be True or False, got {_shown(value)}")
+    return bool(value)
+
+
+def check_choice(name: str, value: Any, choices: Sequence[Any]) -> Any:
+    """``value`` if it equals one of ``choices`` (an array never does; a bool only a bool, a string only a string)."""
+    def same(choice: Any) -> bool:
+        return (_is_bool(value) == _is_bool(choice) and isinstance(value, str) == isinstance(choice, str)
+                and bool(value == choice))
+
+    if isinstance(value, (torch.Tensor, np.ndarray)) or not any(same(choice) for choice in choices):
+        raise InvalidValueError(f"{name} must be one of {', '.join(map(repr, choices))}, got {_shown(value)}")
     return value
 
 

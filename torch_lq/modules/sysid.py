@@ -35,6 +35,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from torch_lq import _validation as V
 from torch_lq.errors import IdentificationError
 from torch_lq.system import LQSystem
 
@@ -208,10 +209,8 @@ class SystemIdentification(TensorDictModuleBase):
 
     def __init__(self, state_dim: int, action_dim: int, *, chunk_size: int = 1 << 16) -> None:
         super().__init__()
-        for name, value in (("state_dim", state_dim), ("action_dim", action_dim), ("chunk_size", chunk_size)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        self.state_dim, self.action_dim, self.chunk_size = state_dim, action_dim, chunk_size
+        self.state_dim, self.action_dim, self.chunk_size = (V.check_int(name, value) for name, value in (
+            ("state_dim", state_dim), ("action_dim", action_dim), ("chunk_size", chunk_size)))
 
     # ------------------------------------------------------------------ data
     def _columns(self, td: TensorDictBase) -> torch.Tensor:

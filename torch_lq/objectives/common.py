@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict, TensorDictParams
 from torchrl.objectives import LossModule
 
-from torch_lq import exact
+from torch_lq import _validation as V, exact
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
@@ -57,8 +57,7 @@ class ModelBasedLoss(LossModule):
                              f"needs [*pop, n, m] = [*pop, {system.action_dim}, {system.state_dim}]")
         if policy.K.dtype != system.dtype:
             raise TypeError(f"policy dtype {policy.K.dtype} differs from the system's {system.dtype}")
-        if reduction not in REDUCTIONS:
-            raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+        V.check_choice("reduction", reduction, REDUCTIONS)
         super().__init__()
         self.convert_to_functional(policy, "actor_network")
         self.system = system

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torch_lq import exact
+from torch_lq import _validation as V, exact
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.objectives.common import ModelBasedLoss
 from torch_lq.system import LQSystem
@@ -67,7 +67,7 @@ class IPOLoss(ModelBasedLoss):
                  optimum: float | exact.RiccatiSolution | None = None, reduction: str = "mean") -> None:
         super().__init__(policy, system, optimum=optimum, reduction=reduction)
         if not system.tau > 0:
-            raise ValueError(f"IPO needs tau > 0 (its covariance update Σ = (τ/2)M⁻¹), got tau={system.tau}")
+            raise V.InvalidValueError(f"IPO needs tau > 0 (its covariance update Σ = (τ/2)M⁻¹), got tau={system.tau}")
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         """The policy-iteration targets and the regression loss towards them (tensordict ignored)."""

@@ -37,6 +37,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from torch_lq import _validation as V
 from torch_lq.errors import IdentificationError
 from torch_lq.modules.sysid import TRANSITION_KEYS, monomials, symmetric_from_monomials
 
@@ -110,8 +111,8 @@ def soft_improvement(H: torch.Tensor, state_dim: int, tau: float) -> tuple[torch
         torch_lq.errors.IdentificationError: H_uu is not positive definite (an estimate too noisy to
             define a greedy policy).
     """
-    if not tau > 0:
-        raise ValueError(f"soft improvement needs tau > 0 (Σ' = (τ/2)H_uu⁻¹), got tau={tau}")
+    if not V.check_number("tau", tau, low=0.0) > 0:
+        raise V.InvalidValueError(f"soft improvement needs tau > 0 (Σ' = (τ/2)H_uu⁻¹), got tau={tau}")
     m = state_dim
     H = (H + H.mT) / 2
     L, info = torch.linalg.cholesky_ex(H[m:, m:])
@@ -157,12 +158,9 @@ class LSTDQ(TensorDictModuleBase):
     def __init__(self, state_dim: int, action_dim: int, *, gamma: float, tau: float,
                  chunk_size: int = 1 << 16) -> None:
         super().__init__()
-        if not 0 < gamma < 1:
-            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
-        if not tau >= 0:
-            raise ValueError(f"tau must be ≥ 0, got {tau!r}")
-        self.state_dim, self.action_dim, self.gamma, self.tau = state_dim, action_dim, float(gamma), float(tau)
-        self.chunk_size = chunk_size
+        self.state_dim, self.action_dim = V.check_int("state_dim", state_dim), V.check_int("action_dim", action_dim)
+        self.gamma, self.tau = V.check_gamma(gamma), V.check_number("tau", tau, low=0.0)
+        self.chunk_size = V.check_int("chunk_size", chunk_size)
 
     def _chunks(self, transitions: TensorDictBase):
         m, n = self.state_dim, self.action_dim

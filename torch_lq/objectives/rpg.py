@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torch_lq import exact
+from torch_lq import _validation as V, exact
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.objectives.common import ModelBasedLoss
 from torch_lq.system import LQSystem
@@ -79,9 +79,7 @@ class RPGLoss(ModelBasedLoss):
                  optimum: float | exact.RiccatiSolution | None = None, preconditioned: bool = True,
                  reduction: str = "mean") -> None:
         super().__init__(policy, system, optimum=optimum, reduction=reduction)
-        if not isinstance(preconditioned, bool):
-            raise TypeError(f"preconditioned must be a bool, got {type(preconditioned).__name__}")
-        self.preconditioned = preconditioned
+        self.preconditioned = V.check_bool("preconditioned", preconditioned)
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         """f and its RPG surrogate at the policy's current parameters (the tensordict is ignored)."""

@@ -65,7 +65,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-from torch_lq._validation import check_seed
+from torch_lq._validation import check_int, check_seed
 from torch_lq.system import LQSystem
 from torch_lq.trainers.common import TrainResult, judge_admissible
 from torch_lq.trainers.recorder import Recorder, interrupt_handlers
@@ -168,8 +168,7 @@ def prepare(system: LQSystem, algo: str, *, seed: int = 0, budget: int | None = 
     if budget is not None:
         if not entry.takes_budget:
             raise ValueError(f"budget does not apply to algorithm {algo!r} (it runs for a number of iterations)")
-        if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
-            raise ValueError(f"budget must be a positive integer number of environment steps, got {budget!r}")
+        check_int("budget", budget)
     if resume is not None and not entry.resumable:
         raise ValueError(f"resume does not apply to algorithm {algo!r}: it does not write checkpoints")
     kwargs = dict(K0=K0, Sigma0=Sigma0, **options)

@@ -20,13 +20,13 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
-from torch_lq import exact
+from torch_lq import _validation as V, exact
 from torch_lq.envs import LQEnv
 from torch_lq.errors import ConvergenceError, DivergedRolloutError, IdentificationError, UnstableGainError
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.modules.sysid import SystemIdentification
 from torch_lq.system import LQSystem
-from torch_lq.trainers.common import TrainResult, check_seed, initial_policy, progress_row
+from torch_lq.trainers.common import TrainResult, initial_policy, progress_row
 
 __all__ = ["BudgetedRollouts", "CertaintyEquivalence", "certainty_equivalence", "train_ce", "check_ce",
            "behaviour_policy", "make_sampler", "plan_rollouts", "CE_DEFAULTS"]
@@ -50,7 +50,7 @@ class BudgetedRollouts:
     """
 
     def __init__(self, env: LQEnv, budget: int) -> None:
-        check_positive_int("budget", budget, "a positive integer number of environment steps")
+        V.check_int("budget", budget)
         if len(env.batch_size) != 1:
             raise ValueError(f"env must have a 1-d batch size (b,), got {tuple(env.batch_size)}")
         self.env, self.budget, self.used = env, budget, 0
@@ -137,12 +137,10 @@ def check_ce(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seed: int = 0, K
     """Every argument check of :func:`train_ce` (ValueError/TypeError naming the argument), no work."""
     if not isinstance(system, LQSystem):
         raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
-    check_seed(seed)
-    check_positive_int("budget", budget, "a positive integer number of environment steps")
-    check_positive_int("horizon", horizon, "a positive integer number of steps per trajectory")
-    if isinstance(exploration, bool) or not isinstance(exploration, (int, float)) or not (
-            exploration > 0 and math.isfinite(exploration)):
-        raise ValueError(f"exploration must be a positive number (the scale of Σ0), got {exploration!r}")
+    V.check_seed("seed", seed)
+    V.check_int("budget", budget)
+    V.check_int("horizon", horizon)
+    V.check_number("exploration", exploration, low=0.0, low_open=True)
 
 
 def train_ce(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seed: int = 0, K0=None, Sigma0=None,
@@ -199,9 +197,3 @@ def make_sampler(system: LQSystem, budget: int, horizon: int, seed: int) -> tupl
     trajectories, calls, steps = plan_rollouts(budget, horizon)
     env = LQEnv(system, batch_size=(trajectories,), seed=seed)
     return BudgetedRollouts(env, budget), calls, steps
-
-
-def check_positive_int(name: str, value, expected: str) -> None:
-    """ValueError naming ``name`` unless ``value`` is a positive int (bools refused)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be {expected}, got {value!r}")

@@ -129,20 +129,21 @@ def log_metrics(logger, metrics: dict, step: int) -> None:
 def initial_policy(system: LQSystem, K0=None, Sigma0=None) -> GaussianLinearPolicy:
     """The starting policy: K0 (default 0) and Σ0 (default 0.5·I), checked admissible.
 
+    K0 and Σ0 may be tensors, arrays or nested lists; they are converted to the system's dtype and
+    device and their shapes (n, m) and (n, n) checked by :func:`torch_lq._validation.real_tensor`.
+
     Raises:
+        ValueError, TypeError: a wrong shape, kind or a non-finite entry (naming K0 or Sigma0), or
+            Σ0 not symmetric positive definite.
         torch_lq.exact.UnstableGainError: K0 (or K = 0 when K0 is None) is not admissible.
     """
-    n, m, dtype = system.action_dim, system.state_dim, system.dtype
-    K = torch.zeros(n, m, dtype=dtype, device=system.device) if K0 is None else K0
-    Sigma = 0.5 * torch.eye(n, dtype=dtype, device=system.device) if Sigma0 is None else Sigma0
-    for name, value, shape in (("K0", K, (n, m)), ("Sigma0", Sigma, (n, n))):
-        got = tuple(value.shape) if isinstance(value, torch.Tensor) else None
-        if got is not None and got != shape:      # checked here, so a wrong K0 is not blamed on Σ
-            raise ValueError(f"{name} must have shape [{shape[0]}, {shape[1]}] for this system "
-                             f"(n = {n} actions, m = {m} states), got {list(got)}")
-    policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype, device=system.device)
-    if (policy.action_dim, policy.state_dim) != (n, m):
-        raise ValueError(f"K0 must have shape [n, m] = [{n}, {m}], got {tuple(policy.K.shape)}")
+    n, m, dtype, device = system.action_dim, system.state_dim, system.dtype, system.device
+    # each checked here (n actions, m states), so a wrong K0 is not blamed on Σ
+    K = torch.zeros(n, m, dtype=dtype, device=device) if K0 is None else \
+        _validation.real_tensor("K0", K0, dtype=dtype, device=device, shape=(n, m), dims=("n", "m"))
+    Sigma = 0.5 * torch.eye(n, dtype=dtype, device=device) if Sigma0 is None else \
+        _validation.real_tensor("Sigma0", Sigma0, dtype=dtype, device=device, shape=(n, n), dims=("n", "n"))
+    policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype, device=device)
     rho = float(exact.spectral_radius(system, policy.K.detach()))
     if not rho < 1:
         which = "K = 0 (the default initial gain)" if K0 is None else "the initial gain K0"

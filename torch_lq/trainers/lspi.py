@@ -16,10 +16,10 @@ import time
 import torch
 from tensordict import TensorDictBase
 
-from torch_lq import exact
+from torch_lq import _validation as V, exact
 from torch_lq.objectives.lstdq import LSTDQ, soft_improvement
 from torch_lq.system import LQSystem
-from torch_lq.trainers.ce import CE_DEFAULTS, behaviour_policy, check_ce, check_positive_int, make_sampler
+from torch_lq.trainers.ce import CE_DEFAULTS, behaviour_policy, check_ce, make_sampler
 from torch_lq.trainers.common import TrainResult, initial_policy, progress_row
 
 __all__ = ["soft_lspi", "train_lspi", "check_lspi", "LSPI_DEFAULTS"]
@@ -68,10 +68,9 @@ def check_lspi(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seed: int = 0,
     """Every argument check of :func:`train_lspi` (ValueError/TypeError naming the argument), no work."""
     check_ce(system, budget=budget, seed=seed, horizon=horizon, exploration=exploration)
     if not system.tau > 0:
-        raise ValueError(f"soft LSPI needs tau > 0 (its covariance update Σ = (τ/2)H_uu⁻¹), got tau={system.tau}")
-    check_positive_int("max_iterations", max_iterations, "a positive integer")
-    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol >= 0:
-        raise ValueError(f"tol must be a number ≥ 0, got {tol!r}")
+        raise V.InvalidValueError(f"soft LSPI needs tau > 0 (its covariance update Σ = (τ/2)H_uu⁻¹), got tau={system.tau}")
+    V.check_int("max_iterations", max_iterations)
+    V.check_number("tol", tol, low=0.0)
 
 
 def train_lspi(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seed: int = 0, K0=None, Sigma0=None,

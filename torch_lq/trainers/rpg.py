@@ -21,7 +21,7 @@ import torch
 import tqdm
 from tensordict import TensorDict
 
-from torch_lq import exact
+from torch_lq import _validation as V, exact
 from torch_lq.errors import NonPositiveDefiniteError
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.objectives import IPOLoss, RPGLoss
@@ -144,8 +144,7 @@ def check_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = D
               lr_Sigma: float | None = DEFAULT_LR, K0=None, Sigma0=None, line_search: bool = False) -> None:
     """Every check of :func:`train_rpg`'s arguments, without training (ValueError/TypeError, UnstableGainError)."""
     _check_iterations(iterations)
-    if not isinstance(line_search, bool):
-        raise TypeError(f"line_search must be True or False, got {line_search!r}")
+    V.check_bool("line_search", line_search)
     PolicyOptimizer(initial_policy(system, K0, Sigma0), lr_K=DEFAULT_LR if lr_K is None else lr_K,
                     lr_Sigma=DEFAULT_LR if lr_Sigma is None else lr_Sigma)
 
@@ -156,9 +155,8 @@ def check_ipo(system: LQSystem, *, iterations: int = 10, K0=None, Sigma0=None) -
     IPOLoss(initial_policy(system, K0, Sigma0), system)
 
 
-def _check_iterations(iterations) -> None:
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-        raise ValueError(f"iterations must be a non-negative integer, got {iterations!r}")
+def _check_iterations(iterations) -> int:
+    return V.check_int("iterations", iterations, low=0)
 
 
 def _train(system: LQSystem, policy: GaussianLinearPolicy, optimizer: torch.optim.Optimizer,
