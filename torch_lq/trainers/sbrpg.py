@@ -70,7 +70,7 @@ import torch
 import tqdm
 
 from torch_lq import exact
-from torch_lq._validation import check_seed
+from torch_lq._validation import check_int, check_number, check_seed
 from torch_lq.collectors.perturbed import PerturbedRolloutCollector, crn_blocks, rollout_statistics
 from torch_lq.envs import LQEnv
 from torch_lq.errors import DivergedRolloutError, NonPositiveDefiniteError
@@ -105,17 +105,11 @@ def default_horizon(gamma: float) -> int:
 
 
 def _check_int(name: str, value, *, low: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
-    return value
+    return check_int(name, value, low=low)
 
 
 def _check_number(name: str, value, *, low: float = 0.0, allow_zero: bool = True) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or value < low or (value == low and not allow_zero):
-        bound = f"≥ {low:g}" if allow_zero else f"> {low:g}"
-        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
-    return float(value)
+    return check_number(name, value, low=low, low_open=not allow_zero)
 
 
 class SBRPGTrainer:
