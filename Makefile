@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml constraints.txt
 
 demo: $(STAMP)
 	$(PY) experiments/reproduce_paper.py
+	$(PY) -m torch_lq sweep examples/demo_grid.toml --out results/sweep_demo
+	$(PY) -m torch_lq sweep-report results/sweep_demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -1,23 +1,37 @@
 """Which method for which LQ problem: CE, soft LSPI, SB-RPG, PPO and REINFORCE against environment
-steps, scored exactly, with RPG/IPO (model-based) as reference lines (issue 12).
+steps, scored exactly, with RPG/IPO (model-based) as reference lines (issues 12 and 13).
 
 Systems: the paper's (m = 1, n = 3) and seeded random ones, ``LQSystem.random(m, n, state_noise=2,
-input_noise=2, additive=True)`` with (m, n) = (3, 2), (8, 4), (16, 8) (generator seed ``system_seed``;
-multiplicative noise on state and input, additive noise; K = 0 admissible, ρ(γ𝓛_0) = 0.95²).
-Every method starts from K = 0, Σ = 0.5·I and sees the system only through ``LQEnv`` rollouts
-(RPG/IPO excepted: they use the exact model and no environment steps).
+input_noise=2, additive=True, generator=torch.Generator().manual_seed(system_seed))`` with
+(m, n) = (3, 2), (8, 4), (16, 8) (multiplicative noise on state and input, additive noise; K = 0
+admissible, ρ(γ𝓛_0) = 0.95²).  Every method starts from K = 0, Σ = 0.5·I and sees the system only
+through ``LQEnv`` rollouts (RPG/IPO excepted: they use the exact model and no environment steps).
 
-- CE (``torch_lq.trainers.ce.train_ce``) and soft LSPI (``torch_lq.trainers.lspi.train_lspi``): one
-  run per budget and seed (a budget is spent in one collection round; their defaults).
-- SB-RPG (``train_sbrpg`` defaults), PPO and REINFORCE (as in ``experiments/torchrl_agents.py``):
-  one run per seed with the largest budget; the learning curve gives the error at smaller budgets.
+The registry's algorithms (``torch_lq.trainers.api.ALGORITHMS``: ce, lspi, sbrpg with their
+defaults; rpg with the Armijo line search, since the fixed steps overshoot on the random systems;
+ipo) run as cells of a sweep (:mod:`torch_lq.sweep`): one cell per (system, algorithm, seed,
+budget), the returned policy scored exactly, rows in ``OUT/sweep/results.csv``, curves in
+``OUT/sweep/curves/``.  That is the code path of ``python -m torch_lq sweep`` (process pool by
+default, ``--executor ray [--ray-address ...]`` for a cluster), and an interrupted comparison is
+resumed by running the same command again (finished cells are skipped; ``--retry-failed`` reruns
+failed ones).  The grid files are written to ``OUT/sweep/inputs/``, one per system and list of
+budgets (a grid is a full product and the budgets are capped per system); each is checked by
+``load_grid`` and their cells run as one sweep per tier (``sweep-report OUT/sweep`` summarises
+them as any sweep).  Tiers: budgets ≤ ``tier_split`` first on every system, then PPO/REINFORCE,
+then the larger budgets, so a run cut short still has the table.
+
+PPO and REINFORCE (``experiments/torchrl_agents.py``, not in the registry): one run of
+``agent_frames`` steps per seed, its exact evaluations giving the error at every smaller budget;
+each run's curve is written atomically to ``OUT/agents/<system>-<method>-<seed>.csv`` and a rerun
+skips the runs whose file exists.
 
 Outputs in ``--out`` (default ``results/compare``): ``<system>.png`` (relative error
 (f − f*)/|f*| against environment steps, medians and inter-quartile bands over seeds, log axes),
-``compare.csv`` (system, method, seed, env_steps, rel_error, status, wall_s: one row per run and
-budget / evaluation), ``compare.md`` (the median table with the failures counted, and wall times).
-A run that raises a named error (e.g. ``IdentificationError``) is recorded with its error name and
-an infinite error, never dropped.
+``compare.csv`` (system, method, seed, budget, env_steps, rel_error, status, wall_s: one row per
+cell or agent evaluation), ``compare.md`` (medians with quartiles, failures counted and listed
+with their errors, wall times).  A cell that fails (e.g. ``IdentificationError``) or returns an
+inadmissible policy is a row with its status and an infinite error, never dropped.  A budget that
+an algorithm refuses up front (SB-RPG: below one batch) is left out and said so in the table.
 
     python experiments/compare_methods.py --quick     # seconds: smoke run (used by the tests)
     python experiments/compare_methods.py             # the committed results (budgets: see Args)
@@ -27,9 +41,13 @@ from __future__ import annotations
 import csv
 import dataclasses
 import importlib.util
+import json
 import math
+import multiprocessing
 import sys
 import time
+from collections import defaultdict
+from concurrent import futures
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,18 +55,22 @@ import numpy as np
 import torch
 import tyro
 
-from torch_lq import errors, exact
+from torch_lq import exact
 from torch_lq.evaluation import ExactEvaluator
+from torch_lq.sweep import Grid, load_grid, read_results, run_sweep
+from torch_lq.sweep.executors import default_workers
+from torch_lq.sweep.results import atomic_write_text
 from torch_lq.system import LQSystem
-from torch_lq.trainers.ce import train_ce
-from torch_lq.trainers.lspi import train_lspi
-from torch_lq.trainers.rpg import train_ipo, train_rpg
-from torch_lq.trainers.sbrpg import train_sbrpg
+from torch_lq.trainers import api
 
 SYSTEMS = ("paper", "random3x2", "random8x4", "random16x8")
-METHODS = ("CE", "LSPI", "SB-RPG", "PPO", "REINFORCE")
-COLUMNS = ("system", "method", "seed", "env_steps", "rel_error", "status", "wall_s")
-LIBRARY_ERRORS = tuple(getattr(errors, name) for name in errors.__all__)
+#: table label -> registry name of the model-free methods run as sweep cells
+CELL_METHODS = {"CE": "ce", "LSPI": "lspi", "SB-RPG": "sbrpg"}
+#: the model-based reference lines (one cell per system: no seed, no budget) and their options
+REFERENCES = {"RPG": ("rpg", {"line_search": True}), "IPO": ("ipo", {})}
+AGENT_METHODS = ("PPO", "REINFORCE")
+METHODS = tuple(CELL_METHODS) + AGENT_METHODS
+COLUMNS = ("system", "method", "seed", "budget", "env_steps", "rel_error", "status", "wall_s")
 
 
 @dataclass
@@ -56,25 +78,34 @@ class Args:
     """Settings of the comparison (every field is a command-line flag)."""
 
     out: str = "results/compare"
-    """directory for the figures, compare.csv and compare.md"""
+    """directory for the figures, compare.csv, compare.md, sweep/ (cells) and agents/ (PPO/REINFORCE curves)"""
     systems: tuple[str, ...] = SYSTEMS
     """systems to run (paper, random3x2, random8x4, random16x8)"""
     methods: tuple[str, ...] = METHODS
-    """model-free methods to run (CE, LSPI, SB-RPG, PPO, REINFORCE)"""
+    """model-free methods to run (CE, LSPI, SB-RPG, PPO, REINFORCE); RPG/IPO always run"""
     seeds: int = 5
     """seeds per method (0, 1, ...)"""
-    budgets: tuple[int, ...] = (10_000, 30_000, 100_000, 300_000, 1_000_000, 3_000_000, 10_000_000)
-    """environment-step budgets of the table (CE and LSPI: one run each)"""
-    large_budget_cap: int = 1_000_000
-    """largest CE/LSPI budget on the 8×4 and 16×8 systems (memory: the transitions are kept)"""
-    curve_budget: int = 1_024_000
-    """environment steps of each SB-RPG, PPO and REINFORCE run (their curves give smaller budgets)"""
+    budgets: tuple[int, ...] = (10_000, 30_000, 100_000, 300_000, 1_000_000, 10_000_000)
+    """environment-step budgets of the cells (CE, LSPI, SB-RPG: one cell per budget and seed)"""
+    caps: tuple[str, ...] = ("random3x2=1000000", "random8x4=1000000", "random16x8=1000000",
+                             "random16x8/CE=300000")
+    """largest budget per SYSTEM or SYSTEM/METHOD (time: CE on 16×8 costs ~25 s per 1e5 steps)"""
+    tier_split: int = 1_000_000
+    """budgets up to this run first on every system, then the agents, then the larger budgets"""
+    agent_frames: int = 262_144
+    """environment steps of each PPO and REINFORCE run (their curves give the smaller budgets)"""
     eval_rollouts: int = 100
     """Monte Carlo trajectories of each PPO/REINFORCE evaluation (the exact columns are what is plotted)"""
     system_seed: int = 0
     """generator seed of the random systems"""
-    threads: int = 1
-    """torch.set_num_threads"""
+    executor: str = "process"
+    """sweep executor: process (local pool) or ray"""
+    workers: int | None = None
+    """parallel cells and agent runs (default: the CPU count)"""
+    ray_address: str | None = None
+    """Ray cluster for --executor ray (default: a local Ray)"""
+    retry_failed: bool = False
+    """run the cells recorded as failed again"""
     quick: bool = False
     """seconds-long smoke run: 2 seeds, two systems, tiny budgets"""
 
@@ -83,7 +114,8 @@ class Args:
             return self
         return dataclasses.replace(self, seeds=min(self.seeds, 2), systems=tuple(s for s in self.systems
                                                                                 if s in ("paper", "random3x2")),
-                                   budgets=(10_000, 30_000), curve_budget=65_536, eval_rollouts=20)
+                                   budgets=(10_000, 40_000), caps=(), tier_split=40_000, agent_frames=32_768,
+                                   eval_rollouts=20)
 
 
 def make_system(name: str, seed: int) -> LQSystem:
@@ -96,6 +128,102 @@ def make_system(name: str, seed: int) -> LQSystem:
                            additive=True)
 
 
+def parse_caps(caps: tuple[str, ...]) -> dict[str, int]:
+    """``("random8x4=1000000", "random16x8/CE=300000")`` -> {"random8x4": 1000000, "random16x8/CE": 300000}."""
+    parsed = {}
+    for entry in caps:
+        key, sep, value = entry.partition("=")
+        if not sep or not value.isdigit():
+            raise ValueError(f"--caps entries must be SYSTEM=BUDGET or SYSTEM/METHOD=BUDGET, got {entry!r}")
+        parsed[key] = int(value)
+    return parsed
+
+
+# ------------------------------------------------------------------------------------------ the sweep cells
+def system_key(name: str, seed: int) -> str:
+    """The system's entry in the grid files and in results.csv ('paper' or its file, named with its seed)."""
+    return "paper" if name == "paper" else f"{name}-seed{seed}.toml"
+
+
+def admitted(system: LQSystem, algo: str, budget: int) -> str | None:
+    """None if ``train`` accepts the budget, else its first line (SB-RPG: below one batch)."""
+    try:
+        api.prepare(system, algo, budget=budget)
+    except ValueError as err:
+        return str(err).splitlines()[0]
+    return None
+
+
+def plan_grids(args: Args, systems: dict[str, LQSystem], caps: dict[str, int]) -> tuple[list, dict]:
+    """The grid files to run, as (tier, file stem, grid dict), tier 0 before tier 1; and the refused budgets.
+
+    In each tier and system the methods with the same list of budgets share one grid; the reference
+    lines join tier 0 (their budget axis is ignored)."""
+    grids, refused = [], {}
+    for tier in (0, 1):
+        tier_budgets = [b for b in args.budgets if (b <= args.tier_split) == (tier == 0)]
+        for name, system in systems.items():
+            groups: dict[tuple, list[str]] = defaultdict(list)
+            for label in (m for m in args.methods if m in CELL_METHODS):
+                cap = min(caps.get(name, math.inf), caps.get(f"{name}/{label}", math.inf))
+                budgets = []
+                for b in (b for b in tier_budgets if b <= cap):
+                    reason = admitted(system, CELL_METHODS[label], b)
+                    if reason is None:
+                        budgets.append(b)
+                    else:
+                        refused[name, label, b] = reason
+                if budgets:
+                    groups[tuple(budgets)].append(CELL_METHODS[label])
+            if tier == 0:
+                refs = [algo for algo, _ in REFERENCES.values()]
+                groups.setdefault(tuple(tier_budgets[:1] or args.budgets[:1]), []).extend(refs)
+            for budgets, algos in groups.items():
+                options = {algo: opts for algo, opts in REFERENCES.values() if algo in algos and opts}
+                grid = dict(systems=[system_key(name, args.system_seed)], algos=algos,
+                            seeds=list(range(args.seeds)), budgets=list(budgets), options=options)
+                grids.append((tier, f"t{tier}-{name}-{'-'.join(algos)}", grid))
+    return grids, refused
+
+
+def run_grids(grids: list, inputs: Path, out: Path, args: Args) -> float:
+    """Write each grid file, check it with :func:`torch_lq.sweep.load_grid`, and run the union of their
+    cells (in order) as one sweep (:func:`torch_lq.sweep.run_sweep`: one worker pool); return the wall time."""
+    start = time.perf_counter()
+    loaded = []
+    for _, stem, grid in grids:
+        path = inputs / f"{stem}.json"
+        path.write_text(json.dumps(grid, indent=1) + "\n")
+        loaded.append(load_grid(path))
+    if loaded:
+        union = Grid(path=inputs, cells=tuple(cell for grid in loaded for cell in grid.cells),
+                     systems={name: params for grid in loaded for name, params in grid.systems.items()})
+        summary = run_sweep(union, out, executor=args.executor, workers=args.workers,
+                            ray_address=args.ray_address, retry_failed=args.retry_failed, progress=True)
+        print(f"{', '.join(stem for _, stem, _ in grids)}: {summary['done']} done, {summary['failed']} failed, "
+              f"{summary['skipped']} recorded before, {summary['wall_s']:.1f} s", flush=True)
+    return time.perf_counter() - start
+
+
+def cell_rows(results: Path, labels: dict[str, str]) -> list[dict]:
+    """The sweep's rows as comparison rows (a failed or inadmissible cell: rel_error = inf, status = its error)."""
+    names = {**{algo: label for label, algo in CELL_METHODS.items()},
+             **{algo: label for label, (algo, _) in REFERENCES.items()}}
+    rows = []
+    for r in read_results(results) if results.exists() else []:
+        if r["system"] not in labels or r["algo"] not in names:
+            continue
+        ok = r["status"] == "ok"
+        status = "ok" if ok else (r["error"].split(":")[0] if r["status"] == "failed" else r["status"])
+        rows.append(dict(system=labels[r["system"]], method=names[r["algo"]], seed=r["seed"],
+                         budget=int(r["budget"]) if r["budget"] else None,
+                         env_steps=int(r["env_steps"]) if r["env_steps"] else r["budget"],
+                         rel_error=float(r["relative_error"]) if ok else math.inf, status=status,
+                         wall_s=float(r["wall_s"]) if r["wall_s"] else math.nan))
+    return rows
+
+
+# ------------------------------------------------------------------------------------------ PPO and REINFORCE
 def _agents_module():
     path = Path(__file__).with_name("torchrl_agents.py")
     spec = importlib.util.spec_from_file_location("torchrl_agents", path)
@@ -105,104 +233,142 @@ def _agents_module():
     return module
 
 
-# ------------------------------------------------------------------------------------------ runs
-def budget_runs(method: str, system: LQSystem, name: str, budgets, seeds: int, optimum) -> list[dict]:
-    """CE or LSPI: one run per (budget, seed); a named error is a row with its name and rel_error = inf."""
-    trainer = train_ce if method == "CE" else train_lspi
+def agent_run(method: str, system: dict, seed: int, frames: int, eval_rollouts: int, path: str) -> float:
+    """One PPO/REINFORCE run (torchrl_agents settings); its evaluations written atomically to ``path``."""
+    torch.set_num_threads(1)
+    agents = _agents_module()
+    system = LQSystem.from_dict(system)
+    start = time.perf_counter()
+    agent_args = agents.Args(total_frames=frames, eval_rollouts=eval_rollouts)
+    evaluator = ExactEvaluator(system, every=agent_args.eval_every, rollouts=eval_rollouts, seed=10_000 + seed,
+                               optimum=exact.solve_riccati(system))
+    history = agents.train(method, system, agent_args, seed, evaluator, None, progress=False)
+    wall = time.perf_counter() - start
+    lines = ["env_steps,rel_error,wall_s"] + [f"{r['env_steps']},{r['rel_gap']!r},{wall!r}" for r in history]
+    atomic_write_text(Path(path), "\n".join(lines) + "\n")
+    return wall
+
+
+def run_agents(args: Args, systems: dict[str, LQSystem], directory: Path) -> float:
+    """Every (system, agent, seed) run whose curve file is missing, on a local process pool."""
+    start = time.perf_counter()
+    todo = [(method, name, seed) for name in systems for method in args.methods if method in AGENT_METHODS
+            for seed in range(args.seeds) if not (directory / f"{name}-{method}-{seed}.csv").exists()]
+    if todo:
+        with futures.ProcessPoolExecutor(args.workers or default_workers(), mp_context=multiprocessing.get_context("spawn")) as pool:
+            jobs = {pool.submit(agent_run, method, systems[name].to_dict(), seed, args.agent_frames,
+                                args.eval_rollouts, str(directory / f"{name}-{method}-{seed}.csv")):
+                    (method, name, seed) for method, name, seed in todo}
+            for job in futures.as_completed(jobs):
+                print(f"{'-'.join(map(str, jobs[job]))}: {job.result():.1f} s", flush=True)
+    return time.perf_counter() - start
+
+
+def agent_rows(args: Args, directory: Path) -> list[dict]:
     rows = []
-    for budget in budgets:
-        for seed in range(seeds):
-            start = time.perf_counter()
-            try:
-                result = trainer(system, budget=budget, seed=seed, optimum=optimum)
-                rel, status, steps = result.relative_error, "ok", result.env_steps
-            except LIBRARY_ERRORS as err:
-                rel, status, steps = math.inf, type(err).__name__, budget
-            rows.append(dict(system=name, method=method, seed=seed, env_steps=steps, budget=budget, rel_error=rel,
-                             status=status, wall_s=time.perf_counter() - start))
+    for name in args.systems:
+        for method in (m for m in args.methods if m in AGENT_METHODS):
+            for seed in range(args.seeds):
+                path = directory / f"{name}-{method}-{seed}.csv"
+                if path.exists():
+                    rows += [dict(system=name, method=method, seed=str(seed), budget=None,
+                                  env_steps=int(r["env_steps"]), rel_error=float(r["rel_error"]), status="ok",
+                                  wall_s=float(r["wall_s"])) for r in csv.DictReader(path.open())]
     return rows
-
-
-def curve_runs(method: str, system: LQSystem, name: str, args: Args, optimum, agents) -> list[dict]:
-    """SB-RPG, PPO or REINFORCE: one run of ``curve_budget`` steps per seed, one row per evaluation."""
-    rows = []
-    for seed in range(args.seeds):
-        start = time.perf_counter()
-        try:
-            if method == "SB-RPG":
-                history = train_sbrpg(system, budget=args.curve_budget, seed=seed, optimum=optimum).history
-                curve = [(r["env_steps"], r["rel_error"]) for r in history]
-            else:
-                agent_args = agents.Args(total_frames=args.curve_budget, eval_rollouts=args.eval_rollouts)
-                evaluator = ExactEvaluator(system, every=agent_args.eval_every, rollouts=args.eval_rollouts,
-                                           seed=10_000 + seed, optimum=optimum)
-                history = agents.train(method, system, agent_args, seed, evaluator, None, progress=False)
-                curve = [(r["env_steps"], r["rel_gap"]) for r in history]
-            status = "ok"
-        except LIBRARY_ERRORS as err:
-            curve, status = [(args.curve_budget, math.inf)], type(err).__name__
-        wall = time.perf_counter() - start
-        rows += [dict(system=name, method=method, seed=seed, env_steps=steps, budget=None, rel_error=rel,
-                      status=status, wall_s=wall) for steps, rel in curve]
-    return rows
-
-
-def reference_errors(system: LQSystem, optimum) -> dict[str, float]:
-    """The model-based methods' final relative errors: RPG (250 iterations, Armijo line search: the
-    default fixed steps overshoot on the random systems) and IPO (10 iterations)."""
-    return {"RPG": train_rpg(system, line_search=True, optimum=optimum).relative_error,
-            "IPO": train_ipo(system, optimum=optimum).relative_error}
 
 
 # ------------------------------------------------------------------------------------------ summaries
 def at_budget(rows: list[dict], method: str, budget: int, seeds: int) -> list[float]:
-    """Per seed: the error of the run with this budget (CE/LSPI) or the last evaluation within it."""
+    """Per seed: the error of the cell with this budget, or (agents) the last evaluation within it
+    (none if the run is shorter than half the budget)."""
+    mine = [r for r in rows if r["method"] == method]
+    if method in CELL_METHODS:
+        return [r["rel_error"] for r in mine if r["budget"] == budget]
     values = []
     for seed in range(seeds):
-        mine = [r for r in rows if r["method"] == method and r["seed"] == seed]
-        if mine and mine[0]["budget"] is not None:
-            values += [r["rel_error"] for r in mine if r["budget"] == budget]
-        else:
-            within = [r for r in mine if r["env_steps"] <= budget]
-            if within and max(r["env_steps"] for r in mine) >= budget / 2:
-                values.append(within[-1]["rel_error"])
+        curve = [r for r in mine if r["seed"] == str(seed)]
+        within = [r for r in curve if r["env_steps"] <= budget]
+        if within and max(r["env_steps"] for r in curve) >= budget / 2:
+            values.append(within[-1]["rel_error"])
     return values
 
 
-def _cell(values: list[float], seeds: int) -> str:
+def _quartiles(values: list[float]) -> tuple[float, float, float]:
+    """25/50/75 % quantiles with failures (inf) as the largest values (inf where one falls on them)."""
+    v = np.sort(np.array(values, dtype=float))
+    finite = np.where(np.isfinite(v), v, 1e300)
+    q = np.quantile(finite, [0.25, 0.5, 0.75])
+    return tuple(math.inf if x >= 1e299 else float(x) for x in q)
+
+
+def _cell(values: list[float]) -> str:
     if not values:
         return "—"
-    finite = [v for v in values if math.isfinite(v)]
-    text = f"{np.median(values):.1e}" if len(finite) * 2 > len(values) else "diverged"
-    return text + (f" ({len(values) - len(finite)}/{len(values)} failed)" if len(finite) < len(values) else "")
+    q1, median, q3 = _quartiles(values)
+    failed = sum(not math.isfinite(v) for v in values)
+    fmt = lambda x: f"{x:.1e}" if math.isfinite(x) else "fail"  # noqa: E731
+    text = f"{fmt(median)} [{fmt(q1)}, {fmt(q3)}]"
+    return text + (f" ({failed}/{len(values)} failed)" if failed else "")
 
 
-def write_table(path: Path, rows: list[dict], references: dict, args: Args, walls: dict) -> None:
-    lines = ["| system | method | " + " | ".join(f"{b:.0e}" for b in args.budgets) + " | wall s |",
-             "|---|---|" + "---|" * (len(args.budgets) + 1)]
+def _walls(rows: list[dict]) -> dict[tuple[str, str], float]:
+    """Seconds inside the workers per (system, method): cells summed, agent runs once per seed."""
+    walls: dict[tuple[str, str], float] = defaultdict(float)
+    seen = set()
+    for r in rows:
+        key = (r["system"], r["method"], r["seed"], r["budget"])
+        if key not in seen and math.isfinite(r["wall_s"]):
+            seen.add(key)
+            walls[r["system"], r["method"]] += r["wall_s"]
+    return walls
+
+
+def write_table(path: Path, rows: list[dict], refused: dict, args: Args, timing: dict[str, float]) -> None:
+    budgets = args.budgets
+    lines = ["| system | method | " + " | ".join(f"{b:.0e}" for b in budgets) + " | worker s |",
+             "|---|---|" + "---|" * (len(budgets) + 1)]
+    walls = _walls(rows)
     for name in args.systems:
+        mine = [r for r in rows if r["system"] == name]
         for method in args.methods:
-            mine = [r for r in rows if r["system"] == name]
-            cells = [_cell(at_budget(mine, method, b, args.seeds), args.seeds) for b in args.budgets]
+            cells = [("n/a" if (name, method, b) in refused else _cell(at_budget(mine, method, b, args.seeds)))
+                     for b in budgets]
             wall = f"{walls[name, method]:.0f}" if (name, method) in walls else "—"
             lines.append(f"| {name} | {method} | " + " | ".join(cells) + f" | {wall} |")
-        for ref, value in references[name].items():
-            lines.append(f"| {name} | {ref} (exact model, 0 steps) | " + " | ".join([f"{value:.1e}"] * len(args.budgets))
-                         + " | — |")
-    text = ("Median relative error (f(K, Σ) − f*)/|f*| over seeds (exact scoring) at each environment-step budget; "
-            "'k/n failed' counts runs that raised a named error (IdentificationError: the estimate could not be "
-            "used) or returned an inadmissible policy.\n\n" + "\n".join(lines) + "\n")
+        for ref in REFERENCES:
+            value = [r["rel_error"] for r in mine if r["method"] == ref]
+            text = (f"{value[0]:.1e}" if math.isfinite(value[0]) else "fail") if value else "—"
+            wall = f"{walls[name, ref]:.0f}" if (name, ref) in walls else "—"
+            lines.append(f"| {name} | {ref} (exact model, 0 steps) | {text} |" + " |" * (len(budgets) - 1)
+                         + f" {wall} |")
+    failures = defaultdict(list)
+    for r in rows:
+        if r["status"] != "ok":
+            failures[r["system"], r["method"], r["budget"]].append(r["status"])
+    failure_lines = [f"- {s} {m}" + (f" at {b:.0e}" if b else "") + f": {len(v)} × " + ", ".join(sorted(set(v)))
+                     for (s, m, b), v in sorted(failures.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2] or 0))]
+    refused_lines = sorted({f"- {m} on {s}: {reason}" for (s, m, _), reason in refused.items()})
+    text = ("Relative error (f(K, Σ) − f*)/|f*| of the returned policy, scored exactly: median [q1, q3] over "
+            f"{args.seeds} seeds at each environment-step budget (CE, LSPI, SB-RPG: one sweep cell per budget "
+            "and seed; PPO, REINFORCE: the last evaluation of one run within the budget). 'fail' is a run "
+            "that raised a named error or returned an inadmissible policy, counted as an infinite error; "
+            "'n/a': the budget is refused up front; '—': not run. 'worker s': seconds inside the workers "
+            "(cells summed), on a shared, contended CPU.\n\n" + "\n".join(lines) + "\n\n"
+            "Failures:\n\n" + ("\n".join(failure_lines) or "- none") + "\n\n"
+            "Budgets refused up front:\n\n" + ("\n".join(refused_lines) or "- none") + "\n\n"
+            "Wall time of this invocation (a resumed run counts only what it ran): "
+            + ", ".join(f"{k} {v:.0f} s" for k, v in timing.items()) + "\n")
     path.write_text(text)
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
     with path.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
+        writer = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore", lineterminator="\n")
         writer.writeheader()
         writer.writerows(rows)
 
 
-def plot(path: Path, name: str, rows: list[dict], references: dict, args: Args) -> None:
+def plot(path: Path, name: str, rows: list[dict], args: Args) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -213,18 +379,21 @@ def plot(path: Path, name: str, rows: list[dict], references: dict, args: Args) 
         mine = [r for r in rows if r["method"] == method]
         if not mine:
             continue
-        if mine[0]["budget"] is not None:
-            x = np.array(sorted({r["budget"] for r in mine}), dtype=float)
-            ys = np.array([[r["rel_error"] for r in mine if r["budget"] == b] for b in x])
+        if method in CELL_METHODS:
+            x = sorted({r["budget"] for r in mine})
         else:
-            x = np.array(sorted({r["env_steps"] for r in mine if r["env_steps"] > 0}), dtype=float)
-            ys = np.array([at_budget(mine, method, b, args.seeds) or [math.nan] * args.seeds for b in x])
-        ys = np.clip(np.where(np.isfinite(ys), ys, 1e3), 1e-16, 1e3)
-        (line,) = ax.plot(x, np.median(ys, axis=1), marker="o" if method in ("CE", "LSPI") else None, label=method)
-        ax.fill_between(x, np.quantile(ys, 0.25, axis=1), np.quantile(ys, 0.75, axis=1), color=line.get_color(),
-                        alpha=0.2, linewidth=0)
+            x = sorted({r["env_steps"] for r in mine if r["env_steps"] > 0})
+        bands = [_quartiles(v) for b in x if (v := at_budget(mine, method, b, args.seeds))]
+        x = [b for b in x if at_budget(mine, method, b, args.seeds)]
+        if not x:
+            continue
+        q1, median, q3 = (np.clip(np.nan_to_num(np.array(q), posinf=1e3), 1e-16, 1e3) for q in zip(*bands))
+        (line,) = ax.plot(x, median, marker="o" if method in CELL_METHODS else None, label=method)
+        ax.fill_between(x, q1, q3, color=line.get_color(), alpha=0.2, linewidth=0)
     for ref, style in (("RPG", "--"), ("IPO", ":")):
-        ax.axhline(max(references[ref], 1e-16), color="gray", linestyle=style, label=f"{ref} (exact model)")
+        value = [r["rel_error"] for r in rows if r["method"] == ref]
+        if value:
+            ax.axhline(min(max(value[0], 1e-16), 1e3), color="gray", linestyle=style, label=f"{ref} (exact model)")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("environment steps")
@@ -238,32 +407,49 @@ def plot(path: Path, name: str, rows: list[dict], references: dict, args: Args) 
     plt.close(fig)
 
 
+def write_outputs(out: Path, args: Args, labels: dict, refused: dict, timing: dict) -> list[dict]:
+    """compare.csv, compare.md and the figures from what is recorded so far."""
+    rows = cell_rows(out / "sweep" / "results.csv", labels) + agent_rows(args, out / "agents")
+    write_csv(out / "compare.csv", rows)
+    write_table(out / "compare.md", rows, refused, args, timing)
+    for name in args.systems:
+        plot(out / f"{name}.png", name, [r for r in rows if r["system"] == name], args)
+    return rows
+
+
 def main(argv=None) -> list[dict]:
-    """Method-major: after every (method, system) the CSV, the figures and the table are rewritten
-    from what has run, so an interrupted run leaves consistent partial results."""
-    args = tyro.cli(Args, args=argv, description=__doc__.splitlines()[0]).effective()
-    torch.set_num_threads(args.threads)
+    """Tier 0 cells, the agents, tier 1 cells; the outputs are rewritten after each stage."""
+    given = tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
+    unknown = sorted(set(given.methods) - set(METHODS)) + sorted(set(given.systems) - set(SYSTEMS))
+    if unknown:
+        raise SystemExit(f"compare_methods: unknown method or system {unknown[0]!r}; methods: {METHODS}, "
+                         f"systems: {SYSTEMS}")
+    try:
+        parse_caps(given.caps)
+    except ValueError as err:
+        raise SystemExit(f"compare_methods: {err}") from None
+    args = given.effective()
+    caps = parse_caps(args.caps)
+    torch.set_num_threads(1)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    agents = _agents_module() if {"PPO", "REINFORCE"} & set(args.methods) else None
+    inputs = out / "sweep" / "inputs"
+    inputs.mkdir(parents=True, exist_ok=True)
+    (out / "agents").mkdir(exist_ok=True)
     systems = {name: make_system(name, args.system_seed) for name in args.systems}
-    optima = {name: exact.solve_riccati(system) for name, system in systems.items()}
-    references = {name: reference_errors(system, optima[name]) for name, system in systems.items()}
-    rows, walls = [], {}
-    for method in args.methods:
-        for name, system in systems.items():
-            start = time.perf_counter()
-            if method in ("CE", "LSPI"):
-                cap = args.large_budget_cap if system.state_dim >= 8 else max(args.budgets)
-                rows += budget_runs(method, system, name, [b for b in args.budgets if b <= cap], args.seeds,
-                                    optima[name])
-            else:
-                rows += curve_runs(method, system, name, args, optima[name], agents)
-            walls[name, method] = time.perf_counter() - start
-            print(f"{name} {method}: {walls[name, method]:.1f} s", flush=True)
-            write_csv(out / "compare.csv", rows)
-            plot(out / f"{name}.png", name, [r for r in rows if r["system"] == name], references[name], args)
-            write_table(out / "compare.md", rows, references, args, walls)
+    for name, system in systems.items():
+        if name != "paper":
+            system.save(inputs / system_key(name, args.system_seed))
+    labels = {system_key(name, args.system_seed): name for name in systems}
+    grids, refused = plan_grids(args, systems, caps)
+    timing: dict[str, float] = {}
+    start = time.perf_counter()
+    timing["cells ≤ tier split"] = run_grids([g for g in grids if g[0] == 0], inputs, out / "sweep", args)
+    write_outputs(out, args, labels, refused, timing)
+    timing["PPO/REINFORCE"] = run_agents(args, systems, out / "agents")
+    write_outputs(out, args, labels, refused, timing)
+    timing["cells > tier split"] = run_grids([g for g in grids if g[0] == 1], inputs, out / "sweep", args)
+    timing["total"] = time.perf_counter() - start
+    rows = write_outputs(out, args, labels, refused, timing)
     print((out / "compare.md").read_text())
     return rows
 
