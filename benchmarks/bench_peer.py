@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import statistics
 import time
@@ -85,12 +84,14 @@ def section_exact(case: dict, system: LQSystem) -> None:
     f_ref, g_ref = kronecker_reference(case)
     ours = -ev.grad_K.numpy()
     print("1. exact cost and gradient at K = 0 (independent numpy Kronecker solve = reference)")
-    print(f"   ours:  cost {float(ev.cost):.15g}  rel. error {abs(float(ev.cost) - f_ref) / f_ref:.2e}   "
-          f"gradient rel. error {rel(ours, g_ref):.2e}  (max entry {np.abs(ours - g_ref).max() / np.abs(g_ref).max():.2e})")
-    print(f"   vs the file's recorded reference: cost {abs(float(ev.cost) - case['ref_exact_cost_linsolve']) / f_ref:.2e}"
+    f, f_file, f_peer = float(ev.cost), case["ref_exact_cost_linsolve"], case["peer_exact_cost"]
+    max_entry = np.abs(ours - g_ref).max() / np.abs(g_ref).max()
+    print(f"   ours:  cost {f:.15g}  rel. error {abs(f - f_ref) / f_ref:.2e}   "
+          f"gradient rel. error {rel(ours, g_ref):.2e}  (max entry {max_entry:.2e})")
+    print(f"   vs the file's recorded reference: cost {abs(f - f_file) / f_ref:.2e}"
           f"  gradient {rel(ours, case['ref_exact_grad_linsolve']):.2e}")
-    print(f"   peer (recorded): cost {case['peer_exact_cost']:.15g}  rel. error "
-          f"{abs(case['peer_exact_cost'] - f_ref) / f_ref:.2e}   gradient rel. error {rel(case['peer_exact_grad'], g_ref):.2e}")
+    print(f"   peer (recorded): cost {f_peer:.15g}  rel. error {abs(f_peer - f_ref) / f_ref:.2e}   "
+          f"gradient rel. error {rel(case['peer_exact_grad'], g_ref):.2e}")
 
 
 def _times(fn, repeats: int) -> list[float]:
@@ -185,7 +186,8 @@ def section_estimate(case: dict, system: LQSystem, seeds: int, radius: float, lo
                 p = peer[nr]
                 print(f"   {nr:<8d} {T:<6d} {init:12s} {est.rollouts:8d}  {rel(g_T, g_inf):11.3g}   "
                       f"{statistics.mean(errs):19.4f}   {statistics.mean(errs_T):15.4f}   {est.env_steps:<10.3g}  "
-                      f"{statistics.median(wall):10.3g}   {p['rel_err_mean']:.3f} / {p['rel_err_vs_truncated_mean']:.3f}")
+                      f"{statistics.median(wall):10.3g}   "
+                      f"{p['rel_err_mean']:.3f} / {p['rel_err_vs_truncated_mean']:.3f}")
 
 
 def main() -> None:

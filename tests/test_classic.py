@@ -96,7 +96,7 @@ class TestRefusals:
     @pytest.mark.parametrize("gamma", [0.9, 1.0])
     def test_zero_sigma_with_entropy(self, gamma):
         system = LQSystem(A=[[0.5]], B=[[1.0]], Q=[[1.0]], R=[[1.0]], gamma=0.9, tau=0.1)
-        with pytest.raises(ValueError, match="Sigma must be positive definite when tau > 0"):
+        with pytest.raises(ValueError, match=r"Sigma must be positive definite \(when tau > 0"):
             exact.cost(system, [[0.0]], [[0.0]])
         with pytest.raises(ValueError, match="needs tau = 0"):
             train_zeroth_order(system, budget=10_000, horizon=10)
@@ -165,7 +165,8 @@ class TestNetworkCase:
         system = _gravell(network)
         K, nt = LQSystem.gravell_gain(network["K"]), network["nt"]
         zero = _zero_sigma(system)
-        assert float(exact.cost(system, K, zero, horizon=nt)) == pytest.approx(network["ref_truncated_cost_nt"], rel=1e-10)
+        f_nt = float(exact.cost(system, K, zero, horizon=nt))
+        assert f_nt == pytest.approx(network["ref_truncated_cost_nt"], rel=1e-10)
         recorded = np.asarray(network["ref_truncated_grad_nt"])
         ours = -exact.gradient_K(system, K, zero, horizon=nt).numpy()
         assert np.abs(ours - recorded).max() <= 1e-6 * np.abs(recorded).max()

@@ -110,7 +110,8 @@ def two_point_gradient(rollouts: DeterministicRollouts, K, *, samples: int, hori
     cost = out["cost"].double()
     if not bool(torch.isfinite(cost).all()):
         raise DivergedRolloutError(f"{int((~torch.isfinite(cost)).sum())} of {cost.numel()} rollouts overflowed over "
-                                   f"{horizon} steps: K ± rU (r = {radius:g}) is not stabilising; take a smaller radius")
+                                   f"{horizon} steps: K ± rU (r = {radius:g}) is not stabilising; "
+                                   "take a smaller radius")
     per_block = cost.view(group, blocks).T.reshape(blocks, 2 * d, -1).mean(-1)   # [blocks, 2d]
     diff = per_block[:, :d] - per_block[:, d:]
     G = (diff.unsqueeze(-1) * U).sum(1) / (2 * radius)                          # [blocks, d]
