@@ -22,6 +22,7 @@ __all__ = [
     "operator_radius", "spectral_radius", "is_admissible",
     "value_matrix", "control_curvature", "noise_injection", "state_covariance", "entropy_cost",
     "q_value", "cost", "gradient_K", "gradient_Sigma", "natural_gradients", "PolicyEvaluation", "evaluate_policy",
-    "truncated_cost", "truncated_state_covariance", "truncated_gradients", "truncated_value_matrices", "riccati_map", "riccati_residual", "optimal_gain",
+    "truncated_cost", "truncated_state_covariance", "truncated_gradients", "truncated_value_matrices",
+    "riccati_map", "riccati_residual", "optimal_gain",
     "solve_riccati",
 ]
