@@ -291,9 +291,9 @@ class TestMomentRecursion:
             assert abs(float(f_l[i]) - ref_f) <= 1e-10 * abs(ref_f)
             assert_rel(S_l[i], ref_S, 1e-10)
 
-    @pytest.mark.parametrize("horizon", [0, -1, 2.0, True])
-    def test_bad_horizon(self, paper, horizon):
-        with pytest.raises(ValueError, match="horizon"):
+    @pytest.mark.parametrize("horizon, error", [(0, ValueError), (-1, ValueError), (2.0, TypeError), (True, TypeError)])
+    def test_bad_horizon(self, paper, horizon, error):
+        with pytest.raises(error, match=f"^horizon must be a positive integer, got .*{horizon!r}$"):
             exact.truncated_cost(paper, torch.zeros(3, 1), 0.04 * torch.eye(3), horizon)
 
 
@@ -578,7 +578,7 @@ class TestProperties:
 # input checks of the closed forms
 class TestInputs:
     def test_gain_shape(self, paper):
-        with pytest.raises(ValueError, match=r"K must have shape \[\.\.\., 3, 1\]"):
+        with pytest.raises(ValueError, match=r"^K must have shape \[\.\.\., n, m\] = \[\.\.\., 3, 1\], got \(1, 3\)$"):
             exact.cost(paper, torch.zeros(1, 3), 0.04 * torch.eye(3))
 
     def test_gain_not_finite(self, paper):

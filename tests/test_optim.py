@@ -65,7 +65,7 @@ class TestStep:
         torch.testing.assert_close((K_half, Sigma_half), ref.propose(1.0), rtol=1e-14, atol=1e-15)
 
     def test_cholesky_chain_rule_and_its_inverse(self):
-        """cholesky_gradient(G, L) is autograd's ∇_L ⟨G, LLᵀ⟩ on the lower triangle; sigma_gradient inverts it."""
+        """cholesky_gradient(G, L) is autograd's ∇_L ⟨G, LLᵀ⟩ (lower triangle); sigma_gradient inverts it."""
         G, L = 0.1 * _sym(3), torch.linalg.cholesky(_spd(3)).requires_grad_()
         (grad_L,) = torch.autograd.grad((G * (L @ L.mT)).sum(), L)
         L = L.detach()

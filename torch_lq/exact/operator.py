@@ -14,6 +14,7 @@ import math
 
 import torch
 
+from torch_lq import _validation as V
 from torch_lq.errors import UnstableGainError
 from torch_lq.linalg import apply_factors, is_stable_stack, operator_radius, radius_text
 from torch_lq.system import LQSystem
@@ -22,39 +23,23 @@ from torch_lq.system import LQSystem
 __all__ = ["spectral_radius", "is_admissible"]
 
 
-def _as_param(system: LQSystem, value, name: str, shape_tail: tuple[int, int]) -> torch.Tensor:
-    if (isinstance(value, torch.Tensor) and value.is_complex()) or isinstance(value, complex):
-        raise TypeError(f"{name} must be real, got complex input")
-    try:
-        tensor = torch.as_tensor(value, dtype=system.dtype, device=system.device)
-    except (TypeError, ValueError, RuntimeError) as err:
-        raise TypeError(f"{name} must be a real numeric array of shape [..., {shape_tail[0]}, {shape_tail[1]}]: "
-                        f"{err}") from None
-    if tensor.ndim < 2 or tuple(tensor.shape[-2:]) != shape_tail:
-        raise ValueError(f"{name} must have shape [..., {shape_tail[0]}, {shape_tail[1]}], got {tuple(tensor.shape)}")
-    if not torch.isfinite(tensor).all():
-        raise ValueError(f"{name} must be finite, got NaN or Inf entries")
-    return tensor
-
-
 def as_gain(system: LQSystem, K) -> torch.Tensor:
-    return _as_param(system, K, "K", (system.action_dim, system.state_dim))
+    """K as a finite real tensor [..., n, m] of the system's dtype and device (``_validation.real_tensor``)."""
+    return V.real_tensor("K", K, dtype=system.dtype, device=system.device, shape=(system.action_dim, system.state_dim),
+                         dims=("n", "m"), batch=True)
 
 
 def as_covariance(system: LQSystem, Sigma) -> torch.Tensor:
-    """Σ: symmetric (relative tolerance), PSD, and PD when τ > 0 (its log-det enters f)."""
+    """Σ [..., n, n]: finite, symmetric, PSD, and PD when τ > 0 (its log-det enters f), with the relative
+    tolerances of :mod:`torch_lq._validation`."""
     n = system.action_dim
-    Sigma = _as_param(system, Sigma, "Sigma", (n, n))
-    scale = Sigma.detach().abs().amax(dim=(-2, -1)).clamp_min(torch.finfo(Sigma.dtype).tiny)
-    if ((Sigma - Sigma.mT).detach().abs().amax(dim=(-2, -1)) > 1e-8 * scale).any():
-        raise ValueError(f"Sigma must be symmetric (relative tolerance 1e-8), shape [..., {n}, {n}]")
-    eig = torch.linalg.eigvalsh(Sigma.detach())
-    floor = 1e3 * torch.finfo(Sigma.dtype).eps * eig.abs().amax(-1)
-    if system.tau > 0 and not (eig.amin(-1) > floor).all():
-        raise ValueError("Sigma must be positive definite when tau > 0 (its log-determinant enters the cost), "
-                         f"got smallest eigenvalue {float(eig.amin()):.3g}")
-    if not (eig.amin(-1) >= -floor).all():
-        raise ValueError(f"Sigma must be positive semidefinite, got smallest eigenvalue {float(eig.amin()):.3g}")
+    Sigma = V.real_tensor("Sigma", Sigma, dtype=system.dtype, device=system.device, shape=(n, n), dims=("n", "n"),
+                          batch=True)
+    V.check_symmetric("Sigma", Sigma)
+    if system.tau > 0:
+        V.check_positive_definite("Sigma", Sigma, reason="when tau > 0: its log-determinant enters the cost")
+    else:
+        V.check_positive_semidefinite("Sigma", Sigma)
     return Sigma
 
 

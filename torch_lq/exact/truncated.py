@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import torch
 
+from torch_lq import _validation as V
 from torch_lq.exact.operator import as_covariance, as_gain, factors
 from torch_lq.exact.stage import control_curvature, entropy_cost, noise_injection
 from torch_lq.linalg import apply_factors, trace
@@ -35,9 +36,7 @@ def _moments(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor, horizon: in
 
 
 def _check_horizon(horizon: int) -> int:
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
-    return horizon
+    return V.check_int("horizon", horizon)
 
 
 def truncated_cost(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor, horizon: int) -> torch.Tensor:

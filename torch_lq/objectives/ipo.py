@@ -67,7 +67,8 @@ class IPOLoss(ModelBasedLoss):
                  optimum: float | exact.RiccatiSolution | None = None, reduction: str = "mean") -> None:
         super().__init__(policy, system, optimum=optimum, reduction=reduction)
         if not system.tau > 0:
-            raise V.InvalidValueError(f"IPO needs tau > 0 (its covariance update Σ = (τ/2)M⁻¹), got tau={system.tau}")
+            raise V.InvalidValueError(f"IPO needs tau > 0 (its covariance update Σ = (τ/2)M⁻¹), "
+                                      f"got tau={system.tau}")
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         """The policy-iteration targets and the regression loss towards them (tensordict ignored)."""

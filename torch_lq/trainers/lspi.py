@@ -68,7 +68,8 @@ def check_lspi(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seed: int = 0,
     """Every argument check of :func:`train_lspi` (ValueError/TypeError naming the argument), no work."""
     check_ce(system, budget=budget, seed=seed, horizon=horizon, exploration=exploration)
     if not system.tau > 0:
-        raise V.InvalidValueError(f"soft LSPI needs tau > 0 (its covariance update Σ = (τ/2)H_uu⁻¹), got tau={system.tau}")
+        raise V.InvalidValueError(f"soft LSPI needs tau > 0 (its covariance update Σ = (τ/2)H_uu⁻¹), "
+                                  f"got tau={system.tau}")
     V.check_int("max_iterations", max_iterations)
     V.check_number("tol", tol, low=0.0)
 
