@@ -112,3 +112,22 @@ def test_population_on_cuda_matches_cpu_statistically(paper_system):
     ratio = statistics.median(r.relative_error for r in cuda) / statistics.median(r.relative_error for r in cpu)
     assert 0.5 < ratio < 2 and all(r.admissible for r in cuda)
     assert all(r.K.device.type == "cpu" for r in cuda)
+
+
+def test_cli_seeds_json_and_refusals(capsys):
+    import json
+
+    from torch_lq.cli import main
+    assert main(["train", "paper", "--algo", "sbrpg", "--seeds", "2", "--seed", "5", "--budget", "30000",
+                 "--rollouts", "20", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [run["seed"] for run in out["runs"]] == [5, 6] and out["wall_s"] > 0
+    assert all(set(run) == {"seed", "K", "Sigma", "cost", "relative_error", "env_steps", "admissible"}
+               and run["env_steps"] <= 30000 and run["admissible"] for run in out["runs"])
+    assert main(["train", "paper", "--algo", "rpg", "--seeds", "2"]) == 2
+    assert "--seeds does not apply to --algo rpg" in capsys.readouterr().err
+    assert main(["train", "paper", "--algo", "sbrpg", "--seeds", "2", "--budget", "100"]) == 2
+    assert "below one batch" in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        assert main(["train", "paper", "--algo", "sbrpg", "--seeds", "2", "--device", "cuda"]) == 2
+        assert "CUDA is not available" in capsys.readouterr().err

@@ -80,6 +80,8 @@ def _plain(value: Any) -> Any:
     """Tensors to nested lists, non-finite floats to None (JSON has no inf)."""
     if isinstance(value, torch.Tensor):
         return value.detach().cpu().double().tolist()
+    if isinstance(value, (list, dict)):
+        return [_plain(v) for v in value] if isinstance(value, list) else {k: _plain(v) for k, v in value.items()}
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
@@ -155,6 +157,8 @@ def _cmd_train(args: argparse.Namespace) -> dict:
                          f"(it runs for --iterations)")
     options.update({k: v for k, v in given.items() if v is not None})
     start = time.perf_counter()
+    if (args.seeds or 1) > 1 or args.device is not None:        # --seeds 1: the single-learner run as ever
+        return _train_population(args, entry, system, K0, Sigma0, options, start)
     try:
         run = prepare(system, args.algo, seed=args.seed, budget=args.budget, K0=K0, Sigma0=Sigma0, options=options,
                       progress=not args.json, out=args.out, resume=args.resume)
@@ -173,6 +177,45 @@ def _cmd_train(args: argparse.Namespace) -> dict:
     if result.stopped is not None:
         print(f"python -m torch_lq train: stopped early, returning the best policy it measured: {result.stopped}",
               file=sys.stderr)
+    return out
+
+
+def _train_population(args, entry, system, K0, Sigma0, options, start) -> dict:
+    """``train --seeds S [--device D]``: S learners (seeds --seed, --seed + 1, ...) in one batch."""
+    from torch_lq.trainers.api import prepare
+
+    name = "--seeds" if args.seeds is not None else "--device"
+    if entry.population is None:
+        raise UsageError(f"python -m torch_lq train: {name} does not apply to --algo {args.algo} (no population trainer)")
+    if args.out is not None or args.resume is not None:
+        raise UsageError(f"python -m torch_lq train: --out/--resume do not apply with {name} (population runs "
+                         f"keep no checkpoint)")
+    count = 1 if args.seeds is None else args.seeds
+    seeds = [args.seed + i for i in range(count)]
+    try:
+        prepare(system, args.algo, seed=seeds[-1], budget=args.budget, K0=K0, Sigma0=Sigma0, options=options)
+        device = torch.device(args.device or "cpu")
+    except (ValueError, TypeError, RuntimeError) as err:
+        raise UsageError(f"python -m torch_lq train: {err}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UsageError(f"python -m torch_lq train: --device {args.device}: CUDA is not available here")
+    budget = {} if args.budget is None else dict(budget=args.budget)
+    results = entry.population(system, seeds=seeds, K0=K0, Sigma0=Sigma0, device=device,
+                               progress=not args.json, **budget, **options)
+    wall = time.perf_counter() - start
+    if count == 1:
+        (result,) = results
+        out = dict(K=result.K, Sigma=result.Sigma, cost=result.cost, optimal_cost=result.optimum.cost,
+                   relative_error=result.relative_error, admissible=result.admissible,
+                   iterations=result.history[-1]["iteration"], wall_s=wall, env_steps=result.env_steps)
+    else:
+        out = dict(runs=[dict(seed=seed, K=r.K, Sigma=r.Sigma, cost=r.cost, relative_error=r.relative_error,
+                              env_steps=r.env_steps, admissible=r.admissible)
+                         | ({} if r.stopped is None else dict(stopped=r.stopped)) for seed, r in zip(seeds, results)],
+                   wall_s=wall)
+    bad = [seed for seed, r in zip(seeds, results) if not r.admissible]
+    if bad:
+        raise _NotAdmissible(out, f"seeds {bad}" if count > 1 else results[0].stopped)
     return out
 
 
@@ -280,6 +323,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sbrpg: the paper's algorithm (one-point, ½L⁻¹ĝ pull-back, fixed η = 0.01, no averaging)")
     p.add_argument("--budget", type=_positive_int,
                    help="sbrpg, ce, lspi: hard cap on environment steps (default sbrpg, lspi: 1000000; ce: 100000)")
+    p.add_argument("--seeds", type=_positive_int, metavar="S",
+                   help="sbrpg: S learners in one batch (seeds --seed, --seed + 1, ...), --budget each; "
+                        "--json prints {\"runs\": [...], \"wall_s\"}")
+    p.add_argument("--device", help="sbrpg: run the learners there (e.g. cuda; default the CPU)")
     from torch_lq.sweep.cli import add_sweep_commands  # sweep GRID, sweep-report DIR
     add_sweep_commands(sub)
     return parser

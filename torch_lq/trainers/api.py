@@ -10,7 +10,9 @@ of environment steps), ``takes_seed`` (it draws random numbers), ``resumable`` (
 :class:`~torch_lq.trainers.recorder.Recorder`, so ``out`` is kept current and ``resume`` works) and a
 one-line ``description`` (the CLI's help) and an optional ``check`` (called by :func:`prepare` with the
 trainer's arguments; raises ValueError/TypeError for bad ones without training).  Add one with :func:`register_algorithm`, from the module
-that defines the trainer or here; the CLI's ``--algo`` choices are ``sorted(ALGORITHMS)``.
+that defines the trainer or here; the CLI's ``--algo`` choices are ``sorted(ALGORITHMS)``.  An optional
+``population`` trains one learner per seed in one batch (``train --seeds S``; sbrpg:
+:func:`~torch_lq.trainers.population.train_population`).
 
 **Trainer function.**  ``trainer(system, *, K0, Sigma0, progress, [seed], [budget], [recorder],
 **options) -> TrainResult``: ``seed`` is passed iff ``takes_seed``, ``budget`` iff ``takes_budget``
@@ -88,6 +90,9 @@ class Algorithm:
     resumable: bool
     description: str = ""
     check: Callable[..., None] | None = None
+    #: ``population(system, *, seeds, budget, K0, Sigma0, device, progress, **options) -> list[TrainResult]``:
+    #: one learner per seed in one batch (e.g. :func:`~torch_lq.trainers.population.train_population`), or None.
+    population: Callable[..., list] | None = None
 
 
 #: name -> :class:`Algorithm`; add to it with :func:`register_algorithm`.
@@ -96,7 +101,8 @@ ALGORITHMS: dict[str, Algorithm] = {}
 
 def register_algorithm(name: str, trainer: Callable[..., TrainResult], *, options, takes_budget: bool,
                        takes_seed: bool, resumable: bool = False, description: str = "",
-                       check: Callable[..., None] | None = None) -> Algorithm:
+                       check: Callable[..., None] | None = None,
+                       population: Callable[..., list] | None = None) -> Algorithm:
     """Register ``trainer`` under ``name`` (ValueError if the name is taken or an option is a common argument).
 
     ``check``, if given, is called by :func:`prepare` with the trainer's arguments (without ``progress``
@@ -111,7 +117,7 @@ def register_algorithm(name: str, trainer: Callable[..., TrainResult], *, option
     if clash:
         raise ValueError(f"option {clash[0]!r} of algorithm {name!r} is a common argument of train(), not an option")
     ALGORITHMS[name] = entry = Algorithm(name, trainer, options, bool(takes_budget), bool(takes_seed),
-                                         bool(resumable), description, check)
+                                         bool(resumable), description, check, population)
     return entry
 
 
@@ -204,6 +210,7 @@ def _check_options(entry: Algorithm, options) -> dict:
 
 def _register_builtins() -> None:
     from torch_lq.trainers.rpg import check_ipo, check_rpg, train_ipo, train_rpg
+    from torch_lq.trainers.population import train_population
     from torch_lq.trainers.sbrpg import DEFAULTS, check_sbrpg, train_sbrpg
 
     register_algorithm("rpg", train_rpg, options={"iterations", "lr_K", "lr_Sigma", "line_search"},
@@ -213,7 +220,8 @@ def _register_builtins() -> None:
                        resumable=True, check=check_ipo,
                        description="policy iteration on the exact evaluation (model-based)")
     register_algorithm("sbrpg", train_sbrpg, options=set(DEFAULTS) - {"budget"}, takes_budget=True, takes_seed=True,
-                       resumable=True, check=check_sbrpg, description="sample-based RPG from rollouts only (model-free)")
+                       resumable=True, check=check_sbrpg, population=train_population,
+                       description="sample-based RPG from rollouts only (model-free)")
     from torch_lq.trainers.ce import CE_DEFAULTS, check_ce, train_ce
     from torch_lq.trainers.lspi import LSPI_DEFAULTS, check_lspi, train_lspi
 
