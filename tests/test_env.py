@@ -379,8 +379,14 @@ class TestBadInput:
             LQEnv(paper_system, batch_size=(4,), common_random_numbers=0)
 
     def test_unknown_noise_law(self, paper_system):
-        with pytest.raises(ValueError, match="noise must be one of"):
+        with pytest.raises(ValueError, match="noise must be one of 'gaussian', 'rademacher', got str 'uniform'"):
             LQEnv(paper_system, noise="uniform")
+
+    def test_seed_is_checked_by_name(self, paper_system):
+        with pytest.raises(TypeError, match=r"^seed must be an integer in \[0, 2\*\*63\), got float 1.5$"):
+            LQEnv(paper_system, seed=1.5)                          # was silently int(1.5) = 1
+        with pytest.raises(ValueError, match=r"^seed must be an integer in \[0, 2\*\*63\), got -1$"):
+            LQEnv(paper_system).set_seed(-1)
 
     def test_bad_dtype_and_system(self, paper_system):
         with pytest.raises(TypeError, match="dtype must be torch.float32 or torch.float64"):

@@ -19,6 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from torch_lq import _validation as V
 from torch_lq.system import LQSystem
 
 __all__ = ["LQEnv", "NOISE_LAWS"]
@@ -45,7 +46,8 @@ class LQEnv(EnvBase):
     Args:
         system: the LQ system (its ``gamma`` and ``tau`` are not used by the environment).
         batch_size: the population of trajectories, any shape, e.g. ``(2 * M, N)``.
-        seed: seed of the environment's own ``torch.Generator`` (None: a fresh random seed).
+        seed: seed of the environment's own ``torch.Generator``, an integer in [0, 2⁶³) (None: a fresh
+            random seed).
         device: device of the buffers, specs and generator (default: the system's device).
         dtype: torch.float32 or torch.float64 (default: the system's dtype).
         noise: law of the dynamics noise w^x, w^u, e and of the driving noise of x0,
@@ -124,10 +126,9 @@ class LQEnv(EnvBase):
                  common_random_numbers: int = 1) -> None:
         if not isinstance(system, LQSystem):
             raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
-        if dtype is not None and dtype not in (torch.float32, torch.float64):
-            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-        if noise not in NOISE_LAWS:
-            raise ValueError(f"noise must be one of {NOISE_LAWS}, got {noise!r}")
+        if dtype is not None:
+            V.check_float_dtype(dtype)
+        V.check_choice("noise", noise, NOISE_LAWS)
         device = torch.device(device) if device is not None else system.device
         super().__init__(batch_size=batch_size, device=device)
         self._check_crn(common_random_numbers, self.batch_size, "batch_size")
@@ -145,8 +146,7 @@ class LQEnv(EnvBase):
     # ------------------------------------------------------------------ construction
     @staticmethod
     def _check_crn(k, batch_size: torch.Size, name: str) -> None:
-        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-            raise ValueError(f"common_random_numbers must be a positive integer, got {k!r}")
+        V.check_int("common_random_numbers", k)
         if k > 1 and (len(batch_size) == 0 or batch_size[0] % k != 0):
             raise ValueError(f"common_random_numbers={k} needs {name} dim 0 divisible by {k}, "
                              f"got {name}={tuple(batch_size)}")
@@ -204,9 +204,7 @@ class LQEnv(EnvBase):
 
     # ------------------------------------------------------------------ randomness
     def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            seed = torch.Generator().seed()
-        self._seed = int(seed)
+        self._seed = torch.Generator().seed() if seed is None else V.check_seed("seed", seed)
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(self._seed)
 
