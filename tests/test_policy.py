@@ -240,7 +240,7 @@ class TestBadInput:
             GaussianLinearPolicy(K=torch.tensor([[math.nan]]))
 
     def test_complex_K(self):
-        with pytest.raises(TypeError, match="K must be a real floating tensor"):
+        with pytest.raises(TypeError, match="^K must be real, got a complex tensor$"):
             GaussianLinearPolicy(K=torch.zeros(1, 1, dtype=torch.complex64))
 
     def test_bad_dtype(self):

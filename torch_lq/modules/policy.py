@@ -27,6 +27,8 @@ from tensordict.nn import TensorDictModuleBase, composite_lp_aggregate
 from tensordict.nn.probabilistic import InteractionType, interaction_type
 from torch import nn
 
+from torch_lq import _validation as V
+
 __all__ = ["GaussianLinearPolicy"]
 
 _LOG_2PI = math.log(2 * math.pi)
@@ -34,27 +36,17 @@ _SAMPLING = (None, InteractionType.RANDOM)
 
 
 def _as_real_tensor(name: str, value, dtype: torch.dtype, device) -> torch.Tensor:
-    """``value`` as a finite floating tensor of ``dtype`` on ``device``, or a TypeError/ValueError."""
-    if not isinstance(value, torch.Tensor):
-        try:
-            value = torch.as_tensor(value)
-        except (TypeError, ValueError, RuntimeError) as err:
-            raise TypeError(f"{name} must be a real numeric array, got {type(value).__name__}: {err}") from None
-    if value.is_complex() or value.dtype == torch.bool:
-        raise TypeError(f"{name} must be a real floating tensor, got dtype {value.dtype}")
-    value = value.detach().to(dtype=dtype, device=device)
-    if not torch.isfinite(value).all():
-        raise ValueError(f"{name} must be finite, got NaN or Inf entries")
-    return value
+    """``value`` as a finite real tensor of ``dtype`` on ``device``, detached (``_validation.real_tensor``)."""
+    return V.real_tensor(name, value, dtype=dtype, device=device).detach()
 
 
 def _checked_cholesky(Sigma: torch.Tensor, n: int) -> torch.Tensor:
-    """The Cholesky factor of a stack of symmetric positive definite n×n matrices."""
+    """The Cholesky factor of a stack of symmetric positive definite n×n matrices (symmetry and
+    definiteness judged relative to each matrix's scale, :mod:`torch_lq._validation`)."""
     if Sigma.ndim < 2 or tuple(Sigma.shape[-2:]) != (n, n):
         raise ValueError(f"Sigma must have shape [*pop, n, n] = [*pop, {n}, {n}], got {tuple(Sigma.shape)}")
-    scale = Sigma.abs().amax(dim=(-2, -1)).clamp_min(torch.finfo(Sigma.dtype).tiny)
-    if ((Sigma - Sigma.mT).abs().amax(dim=(-2, -1)) > 1e-8 * scale).any():
-        raise ValueError("Sigma must be symmetric")
+    V.check_symmetric("Sigma", Sigma)
+    V.check_positive_definite("Sigma", Sigma)
     L, info = torch.linalg.cholesky_ex((Sigma + Sigma.mT) / 2)
     if (info != 0).any():
         raise ValueError("Sigma must be positive definite (its Cholesky factorisation failed)")
@@ -110,8 +102,7 @@ class GaussianLinearPolicy(TensorDictModuleBase):
                  dtype: torch.dtype = torch.float64, device=None, in_key="observation",
                  noise_key="action_noise", generator: torch.Generator | None = None) -> None:
         super().__init__()
-        if dtype not in (torch.float32, torch.float64):
-            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        V.check_float_dtype(dtype)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         K_init, L_init = self._initial_values(n, m, K, Sigma, dtype, device)
@@ -126,9 +117,7 @@ class GaussianLinearPolicy(TensorDictModuleBase):
     @staticmethod
     def _initial_values(n, m, K, Sigma, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
         """(K, L) from the constructor's arguments, validated and broadcast to one population shape."""
-        for name, dim in (("n", n), ("m", m)):
-            if dim is not None and (isinstance(dim, bool) or not isinstance(dim, int) or dim < 1):
-                raise ValueError(f"{name} must be a positive integer, got {dim!r}")
+        n, m = (None if dim is None else V.check_int(name, dim) for name, dim in (("n", n), ("m", m)))
         if K is not None:
             K = _as_real_tensor("K", K, dtype, device)
             if K.ndim < 2:
