@@ -131,3 +131,16 @@ def test_compiled_equals_eager_float64_and_float32_within_stated_tolerance(paper
     f32 = kernel32(*(v.float() for v in draws), K.float(), L.float())[0]
     assert f32.dtype == torch.float32
     torch.testing.assert_close(f32.double(), eager[0], rtol=FLOAT32_RTOL, atol=FLOAT32_RTOL * float(eager[0].abs().max()))
+
+
+@pytest.mark.gpu
+def test_compiled_cuda_kernel_equals_cpu_eager(paper_system):
+    system, B, l = paper_system, 1024, 12
+    K, L = _policies(B, system.action_dim, system.state_dim)
+    draws = _draws(LQEnv(system, batch_size=(B,), seed=2), l)
+    want = RolloutKernel(system, horizon=l, gamma=system.gamma, tau=system.tau, compile=False)(*draws, K, L)
+    kernel = RolloutKernel(system, horizon=l, gamma=system.gamma, tau=system.tau, device="cuda", compile=True)
+    got = kernel(*(v.cuda() for v in draws), K.cuda(), L.cuda())
+    for g, w in zip(got, want):
+        assert g.device.type == "cuda"
+        torch.testing.assert_close(g.cpu(), w, rtol=1e-12, atol=1e-12 * float(w.abs().max()))

@@ -37,7 +37,7 @@ import torch
 
 from torch_lq.envs import LQEnv
 
-__all__ = ["RolloutKernel", "rollout_sums"]
+__all__ = ["RolloutKernel", "rollout_sums", "rollout_sums_fused"]
 
 
 def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
@@ -80,6 +80,39 @@ def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tens
         inputs = torch.cat([x.expand(*batch, m), u, w[..., pq:].expand(*batch, w.shape[-1] - pq)], dim=-1)
         Y = (inputs @ dynamics).unflatten(-1, (1 + pq, m))
         x = Y[..., 0, :] + (w[..., :pq].unsqueeze(-2) @ Y[..., 1:, :]).squeeze(-2) if pq else Y[..., 0, :]
+    batch, inf = x.shape[:-1], math.inf
+    return (cost.expand(batch).nan_to_num(nan=inf), S.expand(*batch, m, m).nan_to_num(nan=inf),
+            W.expand(*batch, n, m).nan_to_num(nan=inf), E.expand(*batch, n, n).clone())
+
+
+def rollout_sums_fused(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
+                       L: torch.Tensor, dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor,
+                       log_norm: torch.Tensor, discount: torch.Tensor, tau: float) -> tuple[torch.Tensor, ...]:
+    """:func:`rollout_sums` written with broadcast products and sums over the short matrix dims instead
+    of batched matrix products: what ``torch.compile`` fuses into one loop (a batched matmul of 3×1
+    matrices is an external library call that the compiler cannot fuse; eagerly this form is slower)."""
+    m, n = K.shape[-1], K.shape[-2]
+    pq = dynamics.shape[-1] // m - 1
+    G = dynamics.unflatten(-1, (1 + pq, m))                                     # [k, 1 + pq, m]
+    eye = torch.eye(n, dtype=K.dtype, device=K.device)
+    x = x0
+    cost = S = W = E = None
+    for t in range(discount.shape[0]):
+        eps, w = action_noise[t], noise[t]
+        u = (L * eps.unsqueeze(-2)).sum(-1) - (K * x.unsqueeze(-2)).sum(-1)
+        g = discount[t]
+        stage = (x.unsqueeze(-1) * Q * x.unsqueeze(-2)).sum((-2, -1)) + (u.unsqueeze(-1) * R * u.unsqueeze(-2)).sum(
+            (-2, -1)) + tau * (-0.5 * (eps * eps).sum(-1) - log_norm)
+        moments = (x.unsqueeze(-1) * x.unsqueeze(-2), eps.unsqueeze(-1) * x.unsqueeze(-2),
+                   eps.unsqueeze(-1) * eps.unsqueeze(-2) - eye)
+        if cost is None:
+            cost, S, W, E = g * stage, g * moments[0], g * moments[1], g * moments[2]
+        else:
+            cost, S, W, E = cost + g * stage, S + g * moments[0], W + g * moments[1], E + g * moments[2]
+        batch = u.shape[:-1]
+        inputs = torch.cat([x.expand(*batch, m), u, w[..., pq:].expand(*batch, w.shape[-1] - pq)], dim=-1)
+        coef = torch.cat([torch.ones_like(w[..., :1]), w[..., :pq]], dim=-1)              # (1, w_1, ..., w_pq)
+        x = (inputs[..., :, None, None] * G * coef[..., None, :, None]).sum((-3, -2))
     batch, inf = x.shape[:-1], math.inf
     return (cost.expand(batch).nan_to_num(nan=inf), S.expand(*batch, m, m).nan_to_num(nan=inf),
             W.expand(*batch, n, m).nan_to_num(nan=inf), E.expand(*batch, n, n).clone())
@@ -138,7 +171,7 @@ class RolloutKernel:
         self.backend = "eager" if compile is False else "inductor"
         self.compile_error: str | None = None
         self.compile_seconds: float | None = None
-        self._compiled = None if compile is False else torch.compile(rollout_sums, dynamic=False, fullgraph=True)
+        self._compiled = None if compile is False else torch.compile(rollout_sums_fused, dynamic=False, fullgraph=True)
 
     @property
     def noise_dim(self) -> int:

@@ -1,0 +1,162 @@
+"""Population SB-RPG and the compiled rollout kernel on the paper's system (issue 14's benchmark).
+
+Two sections (``--section population kernel``, both by default), every ratio against a baseline run
+in the same process, ``torch.set_num_threads(--threads)`` (default 1):
+
+- ``population``: wall time of :func:`~torch_lq.trainers.population.train_population` with S = 1, 8 and
+  64 learners (``--learners``) of ``--budget`` env steps each (default 1e6), against one learner
+  (the population with S = 1, and one :func:`~torch_lq.trainers.sbrpg.train_sbrpg` run, whose wall
+  includes its per-iteration exact history rows); and the median relative error over the first
+  ``--seeds`` learners against the median of ``--seeds`` single-learner runs (train_sbrpg, same
+  seeds).  Targets: 8 learners ≤ 2.5×, 64 ≤ 8× one learner's wall; median error within 1.5×.
+- ``kernel``: element-steps/s (batch × l / s, best of ``--repeats``, taking turns) at ``--batch``
+  (default 65536), float32, of (a) just drawing the normals a rollout needs (the RNG floor), (b)
+  drawing them and running :class:`~torch_lq.collectors.compiled.RolloutKernel` eagerly, (c) the same
+  compiled (its compile time printed apart).  Target: (c) ≥ 0.9 × (a).
+
+``--device cuda`` runs both on the GPU (benchmarks/gpu_check.sh).  On a shared machine the
+timings are noisy: the functions take turns so that load falls on all alike.
+
+    python benchmarks/bench_population.py [--section population kernel] [--budget 1e6] [--learners 8 64]
+        [--seeds 8] [--batch 65536] [--device cpu] [--threads 1] [--repeats 10]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import torch
+
+from torch_lq import exact
+from torch_lq.collectors.compiled import RolloutKernel
+from torch_lq.system import LQSystem
+from torch_lq.trainers.population import train_population
+from torch_lq.trainers.sbrpg import train_sbrpg
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def population_section(args, system: LQSystem, optimum, device: torch.device) -> None:
+    budget = int(args.budget)
+
+    def timed(S: int):
+        start = time.perf_counter()
+        results = train_population(system, budget=budget, seeds=list(range(S)), device=device, optimum=optimum,
+                                   dtype=args.dtype, compile=args.compile)
+        _sync(device)
+        return time.perf_counter() - start, results
+
+    one, one_results = timed(1)
+    start = time.perf_counter()
+    train_sbrpg(system, budget=budget, seed=0, optimum=optimum)
+    single_wall = time.perf_counter() - start
+    print(f"paper system, budget {budget:.3g} env steps per learner, {args.dtype}, device {device}, "
+          f"torch.set_num_threads({args.threads}); one learner: population S=1 {one:.2f} s, "
+          f"train_sbrpg {single_wall:.2f} s\n")
+    print("| learners | wall (s) | × population S=1 | × train_sbrpg | env steps/s (all learners) "
+          "| median rel. error | target |")
+    print("|---|---|---|---|---|---|---|")
+    print(f"| 1 | {one:.2f} | 1.00 | {one / single_wall:.2f} | {budget / one:.3g} "
+          f"| {one_results[0].relative_error:.2e} | |")
+    population = {}
+    for S in args.learners:
+        wall, results = timed(S)
+        population[S] = results
+        target = {8: "≤ 2.5×", 64: "≤ 8×"}.get(S, "")
+        steps = sum(r.env_steps for r in results)
+        print(f"| {S} | {wall:.2f} | {wall / one:.2f} | {wall / single_wall:.2f} | {steps / wall:.3g} "
+              f"| {statistics.median(r.relative_error for r in results):.2e} | {target} |")
+    if args.seeds:
+        single = [train_sbrpg(system, budget=budget, seed=seed, optimum=optimum).relative_error
+                  for seed in range(args.seeds)]
+        S = max(population) if population else 1
+        pool = population.get(S, one_results)[:args.seeds]
+        med_pop, med_single = statistics.median(r.relative_error for r in pool), statistics.median(single)
+        print(f"\nmedian relative error over seeds 0..{args.seeds - 1}: population (S = {S}) {med_pop:.3g}, "
+              f"train_sbrpg {med_single:.3g}, ratio {med_pop / med_single:.2f} (target within 1.5×)")
+
+
+def kernel_section(args, system: LQSystem, device: torch.device) -> None:
+    B, l, dtype = args.batch, 12, torch.float32
+    opts = dict(dtype=dtype, device=device)
+    eager = RolloutKernel(system, horizon=l, gamma=system.gamma, tau=system.tau, dtype=dtype, device=device,
+                          compile=False)
+    compiled = RolloutKernel(system, horizon=l, gamma=system.gamma, tau=system.tau, dtype=dtype, device=device,
+                             compile=True)
+    m, n, d = system.state_dim, system.action_dim, eager.noise_dim
+    width = m + l * (n + d)
+    generator = torch.Generator(device=device).manual_seed(0)
+    opt = exact.solve_riccati(system)
+    K = opt.K.to(**opts)
+    L = torch.linalg.cholesky(opt.Sigma).to(**opts)
+
+    def draw():
+        Z = torch.randn(B, width, generator=generator, **opts)
+        return (Z[:, :m] @ eager.initial_factor.mT, Z[:, m:m + l * n].unflatten(-1, (l, n)).movedim(-2, 0),
+                Z[:, m + l * n:].unflatten(-1, (l, d)).movedim(-2, 0))
+
+    def rng():
+        torch.randn(B, width, generator=generator, **opts)
+
+    def run(kernel):
+        return lambda: kernel(*draw(), K, L)
+
+    start = time.perf_counter()
+    run(compiled)()
+    _sync(device)
+    compile_s = time.perf_counter() - start
+    fns = {"rng": rng, "eager": run(eager), "compiled": run(compiled)}
+    for fn in fns.values():
+        fn()
+    best = {name: math.inf for name in fns}
+    for _ in range(args.repeats):
+        for name, fn in fns.items():
+            _sync(device)
+            start = time.perf_counter()
+            fn()
+            _sync(device)
+            best[name] = min(best[name], time.perf_counter() - start)
+    rate = {name: B * l / t for name, t in best.items()}
+    print(f"\nrollout kernel, paper system, batch {B}, l = {l}, float32, device {device}, "
+          f"torch.set_num_threads({args.threads}), best of {args.repeats}; compile: {compile_s:.1f} s "
+          f"(backend {compiled.backend})\n")
+    print("| RNG floor (el.-steps/s) | eager kernel + draws | compiled kernel + draws | compiled / RNG floor "
+          "| eager / RNG floor | target |")
+    print("|---|---|---|---|---|---|")
+    print(f"| {rate['rng']:.3g} | {rate['eager']:.3g} | {rate['compiled']:.3g} | "
+          f"{rate['compiled'] / rate['rng']:.2f} | {rate['eager'] / rate['rng']:.2f} | ≥ 0.9 |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--section", nargs="+", choices=["population", "kernel"], default=["population", "kernel"])
+    parser.add_argument("--budget", type=float, default=1e6)
+    parser.add_argument("--learners", type=int, nargs="+", default=[8, 64])
+    parser.add_argument("--seeds", type=int, default=8, help="single-learner runs for the error comparison (0: none)")
+    parser.add_argument("--batch", type=int, default=65536)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--float32", action="store_true", help="population in float32 (default float64)")
+    parser.add_argument("--compile", choices=["auto", "on", "off"], default="auto",
+                        help="population's rollout kernel (auto: compile on CUDA only)")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=10)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    args.dtype = torch.float32 if args.float32 else torch.float64
+    args.compile = {"auto": "auto", "on": None, "off": False}[args.compile]
+    device = torch.device(args.device)
+    system = LQSystem.paper()
+    optimum = exact.solve_riccati(system)
+    if "population" in args.section:
+        population_section(args, system, optimum, device)
+    if "kernel" in args.section:
+        kernel_section(args, system, device)
+
+
+if __name__ == "__main__":
+    main()
