@@ -392,3 +392,17 @@ class TestCLIPolicyFiles:
         path.write_text(json.dumps({"K": [[0.0], [0.0], [0.0]]}))
         code, out = self._run(capsys, "evaluate", "paper", "--policy", str(path))
         assert code == 2 and "Sigma may be omitted only when tau = 0" in out.err
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    (dict(horizon=0), ValueError, "^horizon must be a positive integer, got 0$"),
+    (dict(horizon=5, common_random_numbers=3), ValueError, "dividing the batch 4, got 3$"),
+    (dict(horizon=5, common_random_numbers=0), ValueError, "^common_random_numbers must be a positive integer, got 0$"),
+    (dict(horizon=5, generator=None), TypeError, "^generator must be a torch.Generator"),
+])
+def test_deterministic_rollouts_arguments_are_refused_by_name(two_state, kwargs, error, match):
+    r = DeterministicRollouts(_gravell(two_state))
+    with pytest.raises(error, match=match):
+        r.run(torch.zeros(4, 1, 2, dtype=torch.float64), **({"generator": torch.Generator()} | kwargs))
+    with pytest.raises(ValueError, match="^radius must be a finite number > 0, got 0.0$"):
+        two_point_gradient(r, torch.zeros(1, 2), samples=64, horizon=5, radius=0.0, generator=torch.Generator())

@@ -267,3 +267,20 @@ class TestBadInput:
     def test_cholesky_to_raw_needs_positive_diagonal(self):
         with pytest.raises(ValueError, match="positive diagonal"):
             GaussianLinearPolicy.cholesky_to_raw(torch.tensor([[-1.0]]))
+
+
+class TestLinearPolicyArguments:
+    """LinearPolicy (Σ = 0) validates through torch_lq._validation like GaussianLinearPolicy."""
+
+    @pytest.mark.parametrize("kwargs, error, match", [
+        (dict(K=torch.zeros(1, 1, dtype=torch.complex64)), TypeError, "^K must be real, got a complex tensor$"),
+        (dict(K=[[math.nan]]), ValueError, "^K must be finite, got NaN or Inf entries$"),
+        (dict(n=0, m=1), ValueError, "^n must be a positive integer, got 0$"),
+        (dict(n=1, m=True), TypeError, "^m must be a positive integer, got bool True$"),
+        (dict(n=1, m=1, dtype=torch.float16), TypeError, "^dtype must be torch.float32 or torch.float64"),
+    ])
+    def test_refused_by_name(self, kwargs, error, match):
+        from torch_lq.modules import LinearPolicy
+
+        with pytest.raises(error, match=match):
+            LinearPolicy(**kwargs)

@@ -19,6 +19,7 @@ import math
 
 import torch
 
+from torch_lq import _validation as V
 from torch_lq.system import LQSystem
 
 __all__ = ["DeterministicRollouts"]
@@ -64,9 +65,7 @@ class DeterministicRollouts:
     def __init__(self, system: LQSystem, *, dtype: torch.dtype = torch.float64, device=None) -> None:
         if not isinstance(system, LQSystem):
             raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
-        if dtype not in (torch.float32, torch.float64):
-            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-        self.system, self.dtype = system, dtype
+        self.system, self.dtype = system, V.check_float_dtype(dtype)
         self.device = torch.device(device) if device is not None else system.device
         s = system.to(dtype=torch.float64)
         rtol = 64 * torch.finfo(torch.float64).eps
@@ -128,13 +127,12 @@ class DeterministicRollouts:
         m, n = self.state_dim, self.action_dim
         if K.ndim != 3 or tuple(K.shape[1:]) != (n, m):
             raise ValueError(f"K must have shape [B, n, m] = [B, {n}, {m}], got {tuple(K.shape)}")
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
-        B, crn = K.shape[0], common_random_numbers
-        if isinstance(crn, bool) or not isinstance(crn, int) or crn < 1 or B % crn:
-            raise ValueError(f"common_random_numbers must be a positive integer dividing the batch {B}, got {crn!r}")
-        if not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+        V.check_int("horizon", horizon)
+        B, crn = K.shape[0], V.check_int("common_random_numbers", common_random_numbers)
+        if B % crn:
+            raise V.InvalidValueError(f"common_random_numbers must be a positive integer dividing the batch {B}, "
+                                      f"got {crn!r}")
+        V.check_generator("generator", generator, device=self.device)
         x0 = None
         if initial_state is not None:
             x0 = torch.as_tensor(initial_state).to(device=self.device, dtype=self.dtype)

@@ -13,6 +13,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from torch_lq import _validation as V
 from torch_lq.modules.policy import GaussianLinearPolicy
 
 __all__ = ["LinearPolicy"]
@@ -45,20 +46,15 @@ class LinearPolicy(TensorDictModuleBase):
     def __init__(self, n: int | None = None, m: int | None = None, *, K=None, dtype: torch.dtype = torch.float64,
                  device=None, in_key="observation") -> None:
         super().__init__()
-        if dtype not in (torch.float32, torch.float64):
-            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-        for name, dim in (("n", n), ("m", m)):
-            if dim is not None and (isinstance(dim, bool) or not isinstance(dim, int) or dim < 1):
-                raise ValueError(f"{name} must be a positive integer, got {dim!r}")
+        V.check_float_dtype(dtype)
+        n, m = (None if dim is None else V.check_int(name, dim) for name, dim in (("n", n), ("m", m)))
         if K is None:
             if n is None or m is None:
                 raise ValueError("give the dimensions n (action) and m (state), or a gain K of shape [*pop, n, m]")
             K = torch.zeros(n, m, dtype=dtype, device=device)
-        K = torch.as_tensor(K).detach().to(dtype=dtype, device=device)
+        K = V.real_tensor("K", K, dtype=dtype, device=device).detach()
         if K.ndim < 2 or (n is not None and K.shape[-2] != n) or (m is not None and K.shape[-1] != m):
             raise ValueError(f"K must have shape [*pop, n, m] = [*pop, {n or 'n'}, {m or 'm'}], got {tuple(K.shape)}")
-        if not bool(torch.isfinite(K).all()):
-            raise ValueError("K must be finite, got NaN or Inf entries")
         self.K = nn.Parameter(K.clone())
         self.in_key = in_key
         self.in_keys = [in_key]

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
+from torch_lq import _validation as V
 from torch_lq.collectors.deterministic import DeterministicRollouts
 from torch_lq.errors import DivergedRolloutError
 
@@ -88,8 +89,7 @@ def two_point_gradient(rollouts: DeterministicRollouts, K, *, samples: int, hori
     if isinstance(samples, bool) or not isinstance(samples, int) or samples < 2 * group:
         raise ValueError(f"samples must be an integer ≥ {2 * group} (two blocks of {group} rollouts for n = {n}, "
                          f"m = {m}, initial_state={initial_state!r}), got {samples!r}")
-    if not (isinstance(radius, (int, float)) and not isinstance(radius, bool) and math.isfinite(radius) and radius > 0):
-        raise ValueError(f"radius must be a finite number > 0, got {radius!r}")
+    V.check_number("radius", radius, low=0.0, low_open=True)
     dtype, device = rollouts.dtype, rollouts.device
     K = torch.as_tensor(K).to(dtype=torch.float64, device=device)
     if tuple(K.shape) != (n, m) or not bool(torch.isfinite(K).all()):
