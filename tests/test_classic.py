@@ -321,7 +321,7 @@ class TestZerothOrder:
     def test_trainer_converges_on_the_two_state_case(self, two_state):
         """SB-RPG's natural K-step with K perturbations only, from the peer's K = 0."""
         system = _gravell(two_state)
-        result = train_zeroth_order(system, budget=2_000_000, horizon=200, samples=512, lr=0.1, seed=0)
+        result = train_zeroth_order(system, budget=2_000_000, horizon=200, rollouts=512, lr_K=0.1, seed=0)
         assert result.admissible and result.stopped is None
         assert result.history[0]["rel_error"] > 1.0
         assert result.relative_error < 1e-3

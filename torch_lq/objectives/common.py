@@ -10,7 +10,7 @@ from tensordict import TensorDict, TensorDictParams
 from torchrl.objectives import LossModule
 
 from torch_lq import _validation as V, exact
-from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy, LinearPolicy
 from torch_lq.system import LQSystem
 
 __all__ = ["ModelBasedLoss", "REDUCTIONS"]
@@ -32,9 +32,13 @@ class ModelBasedLoss(LossModule):
     ``loss_objective`` is reduced over the population dims [*pop] of the policy as in TorchRL
     (``reduction``: "mean" by default, "sum", or "none" for one loss per member, shape [*pop]);
     without population dims the three agree.  The diagnostics always have shape [*pop].
+
+    The policy is a :class:`GaussianLinearPolicy` or, with τ = 0, the deterministic
+    :class:`LinearPolicy` (Σ = 0, docs/theory.md §11): then ``forward`` reads L_raw as None and the
+    loss steps K alone.
     """
 
-    actor_network: GaussianLinearPolicy
+    actor_network: GaussianLinearPolicy | LinearPolicy
     actor_network_params: TensorDictParams
     target_actor_network_params: TensorDictParams
 
@@ -46,12 +50,15 @@ class ModelBasedLoss(LossModule):
     #: The detached diagnostics that ``forward`` returns besides ``loss_objective`` (and ``optimality_gap``).
     _diagnostic_keys: tuple[str, ...] = ()
 
-    def __init__(self, policy: GaussianLinearPolicy, system: LQSystem, *,
+    def __init__(self, policy: GaussianLinearPolicy | LinearPolicy, system: LQSystem, *,
                  optimum: float | exact.RiccatiSolution | None = None, reduction: str = "mean") -> None:
-        if not isinstance(policy, GaussianLinearPolicy):
-            raise TypeError(f"policy must be a GaussianLinearPolicy, got {type(policy).__name__}")
+        if not isinstance(policy, (GaussianLinearPolicy, LinearPolicy)):
+            raise TypeError(f"policy must be a GaussianLinearPolicy or a LinearPolicy, got {type(policy).__name__}")
         if not isinstance(system, LQSystem):
             raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
+        if isinstance(policy, LinearPolicy) and system.tau > 0:
+            raise V.InvalidValueError(f"a LinearPolicy (Sigma = 0) needs tau = 0, got tau = {system.tau}: with tau > 0 "
+                                      f"the entropy term −tau·log det Sigma is +inf at Sigma = 0")
         if (policy.action_dim, policy.state_dim) != (system.action_dim, system.state_dim):
             raise ValueError(f"policy has K of shape [*pop, {policy.action_dim}, {policy.state_dim}], but the system "
                              f"needs [*pop, n, m] = [*pop, {system.action_dim}, {system.state_dim}]")
@@ -80,10 +87,12 @@ class ModelBasedLoss(LossModule):
         return ["loss_objective", *self._diagnostic_keys, *gap]
 
     @contextlib.contextmanager
-    def _policy_parameters(self) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
-        """The (K, L_raw) of ``actor_network_params``, read from ``actor_network`` under ``to_module``."""
+    def _policy_parameters(self) -> Iterator[tuple[torch.Tensor, torch.Tensor | None]]:
+        """The (K, L_raw) of ``actor_network_params``, read from ``actor_network`` under ``to_module``
+        (L_raw is None for a :class:`LinearPolicy`)."""
         with self.actor_network_params.to_module(self.actor_network):
-            yield self.actor_network.K, self.actor_network.L_raw
+            deterministic = isinstance(self.actor_network, LinearPolicy)
+            yield self.actor_network.K, None if deterministic else self.actor_network.L_raw
 
     def _reduce_population(self, loss: torch.Tensor) -> torch.Tensor:
         """The per-member loss [*pop] reduced by ``self.reduction`` (mean, sum or none).

@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torch_lq import _validation as V, exact
-from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy, LinearPolicy
 from torch_lq.objectives.common import ModelBasedLoss
 from torch_lq.system import LQSystem
 
@@ -28,6 +28,10 @@ class IPOLoss(ModelBasedLoss):
     step *is* the policy-iteration update (lr ∈ (0, 1): a damped update in the raw
     parameters).  It converges quadratically to the Riccati optimum from any admissible K.
 
+    At τ = 0 the greedy covariance is Σ⁺ = 0 (docs/theory.md §11): the policy is then a
+    :class:`LinearPolicy`, the loss is ½ ‖K − K⁺‖²_F alone, and the iteration is Hewer's
+    (Kleinman's) policy iteration for the classic Riccati equation, γ = 1 included.
+
     With population dims [*pop], ``loss_objective`` reduces the members' regression losses over
     the population (``reduction``, TorchRL's convention): with "mean" (default) each member's
     gradient is 1/N of its own (N = the population size), so SGD(lr=1) is a damped step with
@@ -40,12 +44,13 @@ class IPOLoss(ModelBasedLoss):
 
     Args:
         policy: the policy (Parameters shared, not copied).
-        system: the LQ system; needs τ > 0 (Σ⁺ = (τ/2)M⁻¹ must be positive definite).
+        system: the LQ system; τ > 0 with a GaussianLinearPolicy, τ = 0 with a LinearPolicy.
         optimum: f* as a float or :class:`~torch_lq.exact.RiccatiSolution` (optional).
         reduction: "mean" (default), "sum" or "none" over the population (above).
 
     Raises:
-        ValueError: τ = 0.
+        ValueError: a GaussianLinearPolicy with τ = 0 (Σ⁺ = 0 has no Cholesky parameters), or a
+            LinearPolicy with τ > 0.
         torch_lq.exact.UnstableGainError (from forward): K is not admissible.
 
     Examples:
@@ -63,28 +68,35 @@ class IPOLoss(ModelBasedLoss):
 
     _diagnostic_keys = ("cost", "spectral_radius", "step_norm_K", "step_norm_Sigma", "K_target", "Sigma_target")
 
-    def __init__(self, policy: GaussianLinearPolicy, system: LQSystem, *,
+    def __init__(self, policy: GaussianLinearPolicy | LinearPolicy, system: LQSystem, *,
                  optimum: float | exact.RiccatiSolution | None = None, reduction: str = "mean") -> None:
         super().__init__(policy, system, optimum=optimum, reduction=reduction)
-        if not system.tau > 0:
-            raise V.InvalidValueError(f"IPO needs tau > 0 (its covariance update Σ = (τ/2)M⁻¹), "
-                                      f"got tau={system.tau}")
+        if not system.tau > 0 and isinstance(policy, GaussianLinearPolicy):
+            raise V.InvalidValueError(f"IPO with a GaussianLinearPolicy needs tau > 0 (its covariance update "
+                                      f"Σ = (τ/2)M⁻¹ must be positive definite), got tau={system.tau}; at tau = 0 "
+                                      f"Σ = 0: use a LinearPolicy")
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         """The policy-iteration targets and the regression loss towards them (tensordict ignored)."""
         system = self.system
         with self._policy_parameters() as (K, L_raw):
             with torch.no_grad():
-                L = GaussianLinearPolicy.raw_to_cholesky(L_raw)
-                Sigma = L @ L.mT
+                if L_raw is None:                                        # LinearPolicy: Σ = 0
+                    Sigma = self.actor_network.Sigma
+                else:
+                    L = GaussianLinearPolicy.raw_to_cholesky(L_raw)
+                    Sigma = L @ L.mT
                 rho = exact.spectral_radius(system, K)
                 P = exact.value_matrix(system, K)                    # raises UnstableGainError
                 f = (P @ system.X0).diagonal(dim1=-2, dim2=-1).sum(-1) + exact.q_value(system, K, Sigma, P)
                 K_target = exact.optimal_gain(system, P)
                 Sigma_target = 0.5 * system.tau * torch.linalg.inv(exact.control_curvature(system, P))
-                Sigma_target = (Sigma_target + Sigma_target.mT) / 2
-                L_raw_target = GaussianLinearPolicy.cholesky_to_raw(torch.linalg.cholesky(Sigma_target))
-            loss = 0.5 * ((K - K_target) ** 2).sum((-2, -1)) + 0.5 * ((L_raw - L_raw_target) ** 2).sum((-2, -1))
+                Sigma_target = (Sigma_target + Sigma_target.mT) / 2                # 0 at τ = 0
+            loss = 0.5 * ((K - K_target) ** 2).sum((-2, -1))
+            if L_raw is not None:
+                with torch.no_grad():
+                    L_raw_target = GaussianLinearPolicy.cholesky_to_raw(torch.linalg.cholesky(Sigma_target))
+                loss = loss + 0.5 * ((L_raw - L_raw_target) ** 2).sum((-2, -1))
             step_norm_K = torch.linalg.matrix_norm(K_target - K.detach())
         out = TensorDict(
             loss_objective=self._reduce_population(loss),

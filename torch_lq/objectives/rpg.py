@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torch_lq import _validation as V, exact
-from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy, LinearPolicy
 from torch_lq.objectives.common import ModelBasedLoss
 from torch_lq.system import LQSystem
 
@@ -29,6 +29,11 @@ class RPGLoss(ModelBasedLoss):
     Eq. (5), Σ ← Σ − η₂ Σ ∇_Σ f Σ, is not an SGD step on any parameter of the policy: use
     :class:`torch_lq.optim.PolicyOptimizer`, which recovers ∇_Σ f from ``L_raw.grad`` and applies
     it exactly (SGD on the policy's own parameters also works, as plain gradient descent on L_raw).
+
+    With a deterministic :class:`LinearPolicy` (τ = 0, Σ = 0; docs/theory.md §11) the loss is the
+    K-step alone: eq. (4) with S_K evaluated at Σ = 0 (γ = 1 included), ``decrease_rate_Sigma`` is
+    0 and ``grad_norm_Sigma`` the norm of the one-sided ∇_Σ f = M_K/(1 − γ) at Σ = 0 (+inf at γ = 1,
+    where every Σ ≠ 0 has an infinite cost).
 
     With population dims [*pop] on the policy, ``loss_objective`` reduces the members' f over
     the population (``reduction``, TorchRL's convention): with "mean" (default) each member's
@@ -75,7 +80,7 @@ class RPGLoss(ModelBasedLoss):
     _diagnostic_keys = ("cost", "grad_norm_K", "grad_norm_Sigma", "decrease_rate_K", "decrease_rate_Sigma",
                         "spectral_radius")
 
-    def __init__(self, policy: GaussianLinearPolicy, system: LQSystem, *,
+    def __init__(self, policy: GaussianLinearPolicy | LinearPolicy, system: LQSystem, *,
                  optimum: float | exact.RiccatiSolution | None = None, preconditioned: bool = True,
                  reduction: str = "mean") -> None:
         super().__init__(policy, system, optimum=optimum, reduction=reduction)
@@ -86,21 +91,26 @@ class RPGLoss(ModelBasedLoss):
         with self._policy_parameters() as (K_param, L_raw):
             with torch.no_grad():
                 K = K_param.detach()
-                L = GaussianLinearPolicy.raw_to_cholesky(L_raw.detach())
-                Sigma = L @ L.mT
+                if L_raw is None:                                      # LinearPolicy: Σ = 0
+                    Sigma = K.new_zeros(*K.shape[:-1], K.shape[-2])
+                else:
+                    L = GaussianLinearPolicy.raw_to_cholesky(L_raw.detach())
+                    Sigma = L @ L.mT
                 rho = exact.spectral_radius(self.system, K)
                 ev = exact.evaluate_policy(self.system, K, Sigma)      # raises UnstableGainError
                 f, grad_K, G = ev.cost, ev.grad_K, ev.grad_Sigma       # f, ∇_K f = 2E_K S, ∇_Σ f
                 direction_K = 2 * ev.E if self.preconditioned else grad_K  # what K.grad receives
-            L_theta = self.actor_network.raw_to_cholesky(L_raw)
-            surrogate = (direction_K * K_param).sum((-2, -1)) + (G * (L_theta @ L_theta.mT)).sum((-2, -1))
+            surrogate = (direction_K * K_param).sum((-2, -1))
+            if L_raw is not None:
+                L_theta = self.actor_network.raw_to_cholesky(L_raw)
+                surrogate = surrogate + (G * (L_theta @ L_theta.mT)).sum((-2, -1))
         out = TensorDict(
             loss_objective=self._reduce_population(f + (surrogate - surrogate.detach())),
             cost=f,
             grad_norm_K=torch.linalg.matrix_norm(grad_K),
             grad_norm_Sigma=torch.linalg.matrix_norm(G),
             decrease_rate_K=(grad_K * direction_K).sum((-2, -1)),
-            decrease_rate_Sigma=(G * (Sigma @ G @ Sigma)).sum((-2, -1)),
+            decrease_rate_Sigma=torch.zeros_like(f) if L_raw is None else (G * (Sigma @ G @ Sigma)).sum((-2, -1)),
             spectral_radius=rho,
             batch_size=[],
         )

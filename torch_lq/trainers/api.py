@@ -3,7 +3,7 @@ and every new algorithm use.
 
 Contract (read this if you add an algorithm or drive training from code)
 --------------------------------------------------------------------------
-**Registry.**  :data:`ALGORITHMS` maps a name (``"rpg"``, ``"ipo"``, ``"sbrpg"``, and whatever is
+**Registry.**  :data:`ALGORITHMS` maps a name (``"rpg"``, ``"ipo"``, ``"sbrpg"``, ``"zo"``, and whatever is
 registered later) to an :class:`Algorithm`: ``name``, ``trainer`` (the function), ``options`` (the
 keyword arguments it accepts besides the common ones), ``takes_budget`` (its run length is a budget
 of environment steps), ``takes_seed`` (it draws random numbers), ``resumable`` (it drives a
@@ -40,7 +40,8 @@ training (the CLI reports its ValueError/TypeError as refused arguments, exit 2)
 ``train(system, algo, *, seed=0, budget=None, K0=None, Sigma0=None, options=None,
 progress=False, out=None, resume=None)`` checks, before any work:
 
-- ``algo`` is registered (ValueError listing the registered names);
+- ``algo`` is registered (ValueError listing the registered names), and not ``sbrpg`` on a γ = 1
+  system (ValueError pointing to ``zo``);
 - ``seed`` is an integer in [0, 2**63) (None, floats, bools refused; ValueError/TypeError naming ``seed``);
 - ``budget`` is None, or a positive integer and the algorithm ``takes_budget`` (ValueError naming
   ``budget`` and the algorithm otherwise);
@@ -52,7 +53,9 @@ progress=False, out=None, resume=None)`` checks, before any work:
   the end only, ``resume`` is refused.
 
 It then runs the trainer, judges the returned policy *exactly* (``TrainResult.admissible``: K, Σ finite,
-Σ positive definite and ρ(γ𝓛_K) < 1, docs/theory.md §2; for reporting only, after the run) and, with
+ρ(γ𝓛_K) < 1 and Σ a covariance with a finite cost — PD if τ > 0, PSD if τ = 0, 0 at γ = 1 —
+:func:`~torch_lq.trainers.common.judge_admissible`, docs/theory.md §2, §11; for reporting only, after
+the run) and, with
 ``out``, leaves ``DIR/<algo>_curve.csv`` (HISTORY_COLUMNS, appended while it runs) and
 ``DIR/checkpoint.pt`` (written atomically: temp file + ``os.replace``, every
 :data:`~torch_lq.trainers.recorder.CHECKPOINT_INTERVAL_S` seconds and at the end).
@@ -169,6 +172,7 @@ def prepare(system: LQSystem, algo: str, *, seed: int = 0, budget: int | None = 
     entry = _algorithm(algo)
     if not isinstance(system, LQSystem):
         raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
+    _check_discount(entry, system)
     check_seed("seed", seed)
     options = _check_options(entry, options)
     if budget is not None:
@@ -194,6 +198,15 @@ def _algorithm(algo) -> Algorithm:
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
     return ALGORITHMS[algo]
+
+
+def _check_discount(entry: Algorithm, system: LQSystem) -> None:
+    """SB-RPG at γ = 1 refused: the cost is finite there only with τ = 0 and Σ = 0, and SB-RPG's Gaussian
+    policy needs τ > 0 for its Σ-step (docs/theory.md §8, §11); ``zo`` is its K-step alone."""
+    if entry.name == "sbrpg" and system.gamma == 1:
+        raise ValueError("algorithm 'sbrpg' needs gamma < 1: at gamma = 1 the cost is finite only with tau = 0 and "
+                         "Sigma = 0, and its Gaussian policy's Sigma-step needs tau > 0; train the deterministic "
+                         "policy u = −Kx with algorithm 'zo' (--algo zo), SB-RPG's K-step from rollouts")
 
 
 def _check_options(entry: Algorithm, options) -> dict:
@@ -229,6 +242,12 @@ def _register_builtins() -> None:
                        description="certainty equivalence: identify the system from rollouts, solve its Riccati equation")
     register_algorithm("lspi", train_lspi, options=set(LSPI_DEFAULTS), takes_budget=True, takes_seed=True,
                        check=check_lspi, description="soft least-squares policy iteration (LSTD-Q) from rollouts only")
+    from torch_lq.trainers.zeroth_order import ZO_DEFAULTS, check_zeroth_order, train_zeroth_order
+
+    register_algorithm("zo", train_zeroth_order, options=set(ZO_DEFAULTS) - {"budget"}, takes_budget=True,
+                       takes_seed=True, check=check_zeroth_order,
+                       description="zeroth-order policy gradient of u = −Kx (Fazel/Malik; τ = 0, γ = 1 allowed) "
+                                   "from rollouts only (model-free)")
 
 
 _register_builtins()

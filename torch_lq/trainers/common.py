@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torch_lq import _validation, exact
-from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy, LinearPolicy
 from torch_lq.system import LQSystem
 
 __all__ = ["initial_policy", "TrainResult", "progress_row", "log_metrics", "HISTORY_COLUMNS", "check_seed",
@@ -65,19 +65,36 @@ def progress_row(system: LQSystem, optimum: exact.RiccatiSolution, K: torch.Tens
 
 
 def judge_admissible(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor) -> bool:
-    """True iff K and Σ are finite, Σ is positive definite and ρ(γ𝓛_K) < 1 (docs/theory.md §2): the policy
-    is mean-square stabilising and its cost finite.  Exact (uses the model): for reporting after a run,
-    never to steer a model-free learner.  A radius that cannot be computed counts as not admissible."""
+    """True iff the policy is mean-square stabilising and its cost finite (docs/theory.md §2, §11):
+    K and Σ finite, ρ(γ𝓛_K) < 1 (a property of K alone), and Σ a covariance the cost admits —
+    positive definite when τ > 0 (the entropy term), positive semidefinite when τ = 0 (Σ = 0: the
+    deterministic policy u = −Kx), and exactly 0 at γ = 1 (action noise makes the undiscounted cost
+    infinite).  Exact (uses the model): for reporting after a run, never to steer a model-free learner.
+    A radius that cannot be computed counts as not admissible."""
     with torch.no_grad():
         if not (bool(torch.isfinite(K).all()) and bool(torch.isfinite(Sigma).all())):
             return False
-        if int(torch.linalg.cholesky_ex(Sigma)[1].max()) != 0:
+        if not _admissible_covariance(system, Sigma):
             return False
         try:
             rho = float(exact.spectral_radius(system, K))
         except (exact.ConvergenceError, ArithmeticError):
             return False
         return rho < 1
+
+
+def _admissible_covariance(system: LQSystem, Sigma: torch.Tensor) -> bool:
+    """Σ (finite) is one with a finite cost: PD if τ > 0, PSD if τ = 0, 0 if γ = 1 (docs/theory.md §11)."""
+    if system.tau > 0:
+        return int(torch.linalg.cholesky_ex(Sigma)[1].max()) == 0
+    if system.gamma == 1:
+        return not bool(Sigma.any())
+    try:
+        _validation.check_symmetric("Sigma", Sigma)
+        _validation.check_positive_semidefinite("Sigma", Sigma)
+    except _validation.ValidationError:
+        return False
+    return True
 
 
 def check_seed(seed, name: str = "seed") -> int:
@@ -126,29 +143,47 @@ def log_metrics(logger, metrics: dict, step: int) -> None:
             logger.log_scalar(key, float(value), step=step)
 
 
-def initial_policy(system: LQSystem, K0=None, Sigma0=None) -> GaussianLinearPolicy:
+def initial_policy(system: LQSystem, K0=None, Sigma0=None, *,
+                   allow_deterministic: bool = False) -> GaussianLinearPolicy | LinearPolicy:
     """The starting policy: K0 (default 0) and Σ0 (default 0.5·I), checked admissible.
 
     K0 and Σ0 may be tensors, arrays or nested lists; they are converted to the system's dtype and
     device and their shapes (n, m) and (n, n) checked by :func:`torch_lq._validation.real_tensor`.
 
+    ``allow_deterministic`` (the trainers that can take the K-step alone: RPG, IPO): Σ0 = 0, or Σ0
+    omitted at γ = 1, gives the deterministic :class:`~torch_lq.modules.LinearPolicy` u = −K0x
+    (docs/theory.md §11); it needs τ = 0.
+
     Raises:
         ValueError, TypeError: a wrong shape, kind or a non-finite entry (naming K0 or Sigma0), or
-            Σ0 not symmetric positive definite.
+            Σ0 not symmetric positive definite (nor 0 where a deterministic policy is allowed).
         torch_lq.exact.UnstableGainError: K0 (or K = 0 when K0 is None) is not admissible.
     """
     n, m, dtype, device = system.action_dim, system.state_dim, system.dtype, system.device
     # each checked here (n actions, m states), so a wrong K0 is not blamed on Σ
     K = torch.zeros(n, m, dtype=dtype, device=device) if K0 is None else \
         _validation.real_tensor("K0", K0, dtype=dtype, device=device, shape=(n, m), dims=("n", "m"))
-    Sigma = 0.5 * torch.eye(n, dtype=dtype, device=device) if Sigma0 is None else \
+    Sigma = None if Sigma0 is None else \
         _validation.real_tensor("Sigma0", Sigma0, dtype=dtype, device=device, shape=(n, n), dims=("n", "n"))
-    policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype, device=device)
-    rho = float(exact.spectral_radius(system, policy.K.detach()))
+    if allow_deterministic and (not bool(Sigma.any()) if Sigma is not None else system.gamma == 1):
+        if system.tau > 0:
+            raise _validation.InvalidValueError(
+                f"Sigma0 = 0 (the deterministic policy u = −Kx) needs tau = 0, got tau = {system.tau}: with tau > 0 "
+                f"the entropy term −tau·log det Sigma is +inf at Sigma = 0")
+        policy = LinearPolicy(K=K, dtype=dtype, device=device)
+    else:
+        Sigma = 0.5 * torch.eye(n, dtype=dtype, device=device) if Sigma is None else Sigma
+        policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype, device=device)
+    _check_initial_gain(system, policy.K.detach(), given=K0 is not None)
+    return policy
+
+
+def _check_initial_gain(system: LQSystem, K: torch.Tensor, *, given: bool) -> None:
+    """UnstableGainError unless ρ(γ𝓛_K) < 1 (docs/theory.md §2), naming K0 (``given``) or the default K = 0."""
+    rho = float(exact.spectral_radius(system, K))
     if not rho < 1:
-        which = "K = 0 (the default initial gain)" if K0 is None else "the initial gain K0"
+        which = "the initial gain K0" if given else "K = 0 (the default initial gain)"
         raise exact.UnstableGainError(
             f"{which} is not admissible for this system: ρ(γ𝓛_K) = {rho:.6g} ≥ 1. Give an admissible initial "
             f"policy (K0=..., or --init POLICY on the command line), e.g. a stabilising gain such as "
             f"exact.solve_riccati(system).K")
-    return policy

@@ -23,7 +23,7 @@ from tensordict import TensorDict
 
 from torch_lq import _validation as V, exact
 from torch_lq.errors import NonPositiveDefiniteError
-from torch_lq.modules import GaussianLinearPolicy
+from torch_lq.modules import GaussianLinearPolicy, LinearPolicy
 from torch_lq.objectives import IPOLoss, RPGLoss
 from torch_lq.optim import PolicyOptimizer
 from torch_lq.system import LQSystem
@@ -46,7 +46,10 @@ def train_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = D
         iterations: number of updates.
         lr_K, lr_Sigma: η₁, η₂ (None: the default 0.5).  With ``line_search`` they are the first
             trial of each iteration's backtracking.
-        K0, Sigma0: initial policy (default K = 0, Σ = 0.5·I); K0 must be admissible.
+        K0, Sigma0: initial policy (default K = 0, Σ = 0.5·I; at γ = 1, Σ = 0); K0 must be admissible.
+            With τ = 0, Σ0 = 0 (a policy file without Sigma) trains the deterministic policy
+            u = −Kx: the K-step of eq. (4) alone, with S_K at Σ = 0 (docs/theory.md §11); the rows
+            record lr_Sigma = 0.
         line_search: Armijo backtracking on the exact cost (:meth:`PolicyOptimizer.line_search_step`):
             each iteration tries (η₁, η₂)·s for s = 1, ½, ¼, … and takes the first step that keeps
             Σ positive definite, K admissible and decreases f sufficiently.  The rows record the
@@ -70,11 +73,11 @@ def train_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = D
         True
     """
     lr_K = DEFAULT_LR if lr_K is None else lr_K
-    lr_Sigma = DEFAULT_LR if lr_Sigma is None else lr_Sigma
-    policy = initial_policy(system, K0, Sigma0)
+    policy = initial_policy(system, K0, Sigma0, allow_deterministic=True)
+    lr_Sigma = 0.0 if isinstance(policy, LinearPolicy) else DEFAULT_LR if lr_Sigma is None else lr_Sigma
+    optimizer = _rpg_optimizer(policy, lr_K, lr_Sigma, line_search)
     optimum = exact.solve_riccati(system) if optimum is None else optimum
     loss = RPGLoss(policy, system, optimum=optimum)
-    optimizer = PolicyOptimizer(policy, lr_K=lr_K, lr_Sigma=lr_Sigma)
 
     def cost(K: torch.Tensor, Sigma: torch.Tensor) -> float:
         return float(exact.cost(system, K, Sigma))
@@ -112,17 +115,19 @@ def train_ipo(system: LQSystem, *, iterations: int = 10, K0=None, Sigma0=None,
     Converges quadratically from any admissible K0 (default K = 0; Σ0, default 0.5·I, only
     enters row 0).  The rows record lr_K = lr_Sigma = 1 (the SGD step size that makes the
     regression step the full policy-iteration update).  Arguments as in :func:`train_rpg`.
+    At τ = 0 (γ = 1 included) Σ* = 0: the policy is the deterministic u = −Kx from row 0 on (Σ0
+    omitted or 0), the iteration is Hewer's/Kleinman's, and the result has Σ = 0 (docs/theory.md §11).
 
     Raises:
         torch_lq.exact.UnstableGainError: K0 is not admissible.
-        ValueError: the system has τ = 0.
+        ValueError: τ = 0 with a Σ0 other than 0; τ > 0 with Σ0 = 0.
 
     Examples:
         >>> from torch_lq import LQSystem
         >>> train_ipo(LQSystem.paper()).relative_error < 1e-12
         True
     """
-    policy = initial_policy(system, K0, Sigma0)
+    policy = _ipo_policy(system, K0, Sigma0)
     optimum = exact.solve_riccati(system) if optimum is None else optimum
     loss = IPOLoss(policy, system, optimum=optimum)
     optimizer = torch.optim.SGD(policy.parameters(), lr=1.0)
@@ -145,21 +150,43 @@ def check_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = D
     """Every check of :func:`train_rpg`'s arguments, without training (ValueError/TypeError, UnstableGainError)."""
     _check_iterations(iterations)
     V.check_bool("line_search", line_search)
-    PolicyOptimizer(initial_policy(system, K0, Sigma0), lr_K=DEFAULT_LR if lr_K is None else lr_K,
-                    lr_Sigma=DEFAULT_LR if lr_Sigma is None else lr_Sigma)
+    _rpg_optimizer(initial_policy(system, K0, Sigma0, allow_deterministic=True), DEFAULT_LR if lr_K is None else lr_K,
+                   DEFAULT_LR if lr_Sigma is None else lr_Sigma, line_search)
 
 
 def check_ipo(system: LQSystem, *, iterations: int = 10, K0=None, Sigma0=None) -> None:
     """Every check of :func:`train_ipo`'s arguments, without training."""
     _check_iterations(iterations)
-    IPOLoss(initial_policy(system, K0, Sigma0), system)
+    IPOLoss(_ipo_policy(system, K0, Sigma0), system)
+
+
+def _rpg_optimizer(policy: GaussianLinearPolicy | LinearPolicy, lr_K, lr_Sigma,
+                   line_search: bool) -> torch.optim.Optimizer:
+    """PolicyOptimizer (eqs. (4)–(5)); for a LinearPolicy, SGD on K alone (eq. (4); line search refused)."""
+    if not isinstance(policy, LinearPolicy):
+        return PolicyOptimizer(policy, lr_K=lr_K, lr_Sigma=lr_Sigma)
+    if line_search:
+        raise V.InvalidValueError("line_search applies to a Gaussian policy only: with Sigma = 0 (the deterministic "
+                                  "policy) RPG takes fixed K-steps; give lr_K (--lr-K) instead")
+    return torch.optim.SGD([policy.K], lr=V.check_number("lr_K", lr_K, low=0.0))
+
+
+def _ipo_policy(system: LQSystem, K0, Sigma0) -> GaussianLinearPolicy | LinearPolicy:
+    """IPO's start: Gaussian (K0, Σ0) when τ > 0; at τ = 0 the LinearPolicy u = −K0x (Σ0 omitted or 0)."""
+    if system.tau == 0 and Sigma0 is None:
+        Sigma0 = torch.zeros(system.action_dim, system.action_dim, dtype=system.dtype, device=system.device)
+    policy = initial_policy(system, K0, Sigma0, allow_deterministic=True)
+    if system.tau == 0 and not isinstance(policy, LinearPolicy):
+        raise V.InvalidValueError("IPO at tau = 0 converges to Sigma* = 0 and trains the deterministic policy "
+                                  "u = −Kx: Sigma0 must be omitted or 0")
+    return policy
 
 
 def _check_iterations(iterations) -> int:
     return V.check_int("iterations", iterations, low=0)
 
 
-def _train(system: LQSystem, policy: GaussianLinearPolicy, optimizer: torch.optim.Optimizer,
+def _train(system: LQSystem, policy: GaussianLinearPolicy | LinearPolicy, optimizer: torch.optim.Optimizer,
            optimum: exact.RiccatiSolution, iterations: int, update: Callable[[int], tuple[dict, float, float]],
            logger, progress: bool, name: str, recorder, *, first_lrs: tuple[float, float], diverged: str) -> TrainResult:
     """The shared loop: row 0 (with the step sizes of the first update), then ``iterations`` calls of
@@ -198,7 +225,7 @@ def _train(system: LQSystem, policy: GaussianLinearPolicy, optimizer: torch.opti
                        env_steps=0, wall_s=time.perf_counter() - start, optimum=optimum)
 
 
-def _row(system: LQSystem, optimum: exact.RiccatiSolution, policy: GaussianLinearPolicy, iteration: int,
+def _row(system: LQSystem, optimum: exact.RiccatiSolution, policy: GaussianLinearPolicy | LinearPolicy, iteration: int,
          **lrs: float) -> dict:
     with torch.no_grad():
         return progress_row(system, optimum, policy.K, policy.Sigma, iteration=iteration, **lrs)
