@@ -1,29 +1,38 @@
-"""SB-RPG on the paper's system: relative cost error against environment steps (issue 5's benchmark).
+"""SB-RPG relative cost error against environment steps: the paper's system (issue 5) and the seeded
+random systems of issue 15.
 
-For each configuration, ``--seeds`` runs of :func:`torch_lq.trainers.sbrpg.train_sbrpg` with a budget of
-the largest checkpoint; the trainer's averaging and step sizes do not depend on the budget, so the
-history row with the most environment steps ≤ a checkpoint is the state a run with that budget
+For each configuration and system, ``--seeds`` runs of :func:`torch_lq.trainers.sbrpg.train_sbrpg` with
+a budget of the largest checkpoint; the trainer's averaging and step sizes do not depend on the budget,
+so the history row with the most environment steps ≤ a checkpoint is the state a run with that budget
 ends in (``--check`` verifies this for one seed at 4·10⁶).  Configurations:
 
-- ``two_point``: the library defaults (antithetic pairs on common random numbers, noise control
-  variates, curvature-normalised steps, iterate averaging, cost test);
-- ``two_point, no CV``: the same without the control variates;
+- ``two_point``: the library defaults (antithetic pairs on common random numbers, orthogonal
+  perturbation blocks, pathwise control variates, curvature-normalised steps, iterate averaging,
+  cost test);
+- ``noise CV``: the defaults before issue 15 (independent directions, the noise control variates);
+- ``pathwise, iid``: pathwise control variates on independent directions (what the orthogonal blocks buy);
+- ``two_point, no CV``: antithetic pairs, independent directions, no control variates;
 - ``one_point``: the defaults with the paper's one-point estimator (r = 0.1, no control variates);
-- ``paper``: the paper's Algorithm 1 as printed (``PAPER_SETTINGS``: one-point, the paper's Σ
-  pull-back, constant steps, last iterate, no cost test).
+- ``paper``: the paper's Algorithm 1 as printed (``PAPER_SETTINGS``).
 
-Prints a markdown table: the median over seeds of the relative error |f − f*|/|f*| of the returned
-(averaged) policy and of the last iterate at each checkpoint, and the median wall time to reach it
-(one thread: ``torch.set_num_threads(1)``; the history rows' exact-cost evaluation is included).
-Targets (two_point): ≤ 1e-2 at 2·10⁵, ≤ 1e-4 at 4·10⁶, the 4·10⁶ run in under 10 s.
+Systems: ``paper`` (LQSystem.paper()) and ``MxN`` = ``LQSystem.random(M, N,
+generator=torch.Generator().manual_seed(0), state_noise=2, input_noise=2)`` (M states, N inputs).
 
-    python benchmarks/bench_sbrpg.py [--seeds 10] [--checkpoints 2e5 1e6 4e6 1e7] [--configs ...] [--check]
+Prints a markdown table per system: the median over seeds (seeds 0 … S−1) of the relative error
+|f − f*|/|f*| of the returned (averaged) policy, the worst seed's, and the median wall time to reach it
+(one thread: ``torch.set_num_threads(1)``; the history rows' exact-cost evaluation is included; on a
+shared machine wall times are noisy).  Targets (two_point, median over 5 seeds at 10⁷ steps, issue 15):
+4×2 ≤ 1e-4, 8×4 ≤ 3e-4, 16×8 ≤ 1e-3; paper ≤ 4.4e-5 at 2·10⁵ and ≤ 1.9e-6 at 4·10⁶.
+
+    python benchmarks/bench_sbrpg.py [--systems paper 4x2 8x4 16x8] [--seeds 5]
+        [--checkpoints 2e5 1e6 4e6 1e7] [--configs ...] [--check]
 """
 from __future__ import annotations
 
 import argparse
 import statistics
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 import torch
 
@@ -33,10 +42,27 @@ from torch_lq.trainers.sbrpg import PAPER_SETTINGS, train_sbrpg
 
 CONFIGS = {
     "two_point": {},
-    "two_point, no CV": dict(control_variates=False),
+    "noise CV": dict(control_variates="noise", orthogonal=False),
+    "pathwise, iid": dict(orthogonal=False),
+    "two_point, no CV": dict(control_variates="none", orthogonal=False),
     "one_point": dict(estimator="one_point"),
     "paper": PAPER_SETTINGS,
 }
+
+#: Issue 15's targets for the defaults: (system, steps) -> bound on the median relative error.
+TARGETS = {("paper", 2e5): 4.4e-5, ("paper", 4e6): 1.9e-6, ("4x2", 1e7): 1e-4, ("8x4", 1e7): 3e-4,
+           ("16x8", 1e7): 1e-3}
+
+#: Default checkpoints: the paper's system (issue 5) and the random systems (issue 15).
+CHECKPOINTS = {"paper": [2e5, 1e6, 4e6, 1e7], "random": [1e6, 1e7]}
+
+
+def make_system(name: str) -> LQSystem:
+    """``paper`` or ``MxN``: LQSystem.random(M, N) seeded as issue 15 states it."""
+    if name == "paper":
+        return LQSystem.paper()
+    m, n = (int(v) for v in name.lower().split("x"))
+    return LQSystem.random(m, n, generator=torch.Generator().manual_seed(0), state_noise=2, input_noise=2)
 
 
 def at_checkpoints(history: list[dict], checkpoints: list[float]) -> list[dict]:
@@ -44,20 +70,26 @@ def at_checkpoints(history: list[dict], checkpoints: list[float]) -> list[dict]:
     return [[row for row in history if row["env_steps"] <= c][-1] for c in checkpoints]
 
 
-def run(config: str, seeds: int, checkpoints: list[float], optimum) -> dict:
-    system = LQSystem.paper()
-    rows = []
-    for seed in range(seeds):
-        result = train_sbrpg(system, budget=int(max(checkpoints)), seed=seed, optimum=optimum, **CONFIGS[config])
-        rows.append(at_checkpoints(result.history, checkpoints))
+def one_run(job: tuple) -> list[dict]:
+    """One seed of one configuration on one system (a worker process's unit of work)."""
+    name, config, seed, checkpoints = job
+    torch.set_num_threads(1)
+    system = make_system(name)
+    optimum = exact.solve_riccati(system)
+    result = train_sbrpg(system, budget=int(max(checkpoints)), seed=seed, optimum=optimum, **CONFIGS[config])
+    return at_checkpoints(result.history, checkpoints)
+
+
+def summary(rows: list[list[dict]], checkpoints: list[float]) -> dict:
     median = lambda key, i: statistics.median(r[i][key] for r in rows)          # noqa: E731
     return {c: dict(rel=median("rel_error", i), last=median("iterate_rel_error", i), wall=median("wall_s", i),
                     worst=max(r[i]["rel_error"] for r in rows)) for i, c in enumerate(checkpoints)}
 
 
-def check_budget_independence(optimum) -> None:
-    """A 4·10⁶-step run ends where the 10⁷-step run's history says it does (seed 0)."""
+def check_budget_independence() -> None:
+    """A 4·10⁶-step run ends where the 10⁷-step run's history says it does (seed 0, paper's system)."""
     system = LQSystem.paper()
+    optimum = exact.solve_riccati(system)
     start = time.perf_counter()
     short = train_sbrpg(system, budget=4_000_000, seed=0, optimum=optimum)
     wall = time.perf_counter() - start
@@ -71,35 +103,36 @@ def check_budget_independence(optimum) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seeds", type=int, default=10)
-    parser.add_argument("--checkpoints", type=float, nargs="+", default=[2e5, 1e6, 4e6, 1e7])
-    parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    parser.add_argument("--systems", nargs="+", default=["paper", "4x2", "8x4", "16x8"],
+                        help="'paper' and/or MxN random systems (e.g. 32x16)")
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--checkpoints", type=float, nargs="+", default=None,
+                        help="environment steps (default: 2e5 1e6 4e6 1e7 for paper, 1e6 1e7 for random systems)")
+    parser.add_argument("--configs", nargs="+", default=["two_point", "noise CV"], choices=list(CONFIGS))
+    parser.add_argument("--workers", type=int, default=1, help="seeds run in this many processes at once")
     parser.add_argument("--check", action="store_true", help="also verify a 4e6 budget ends at the 1e7 run's row")
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    optimum = exact.solve_riccati(LQSystem.paper())
-    checkpoints = sorted(args.checkpoints)
-    header = " | ".join(f"{c:.0e} steps" for c in checkpoints)
-    print(f"Paper's system, median over {args.seeds} seeds: relative error of the returned (averaged) policy "
-          f"[last iterate] (wall s)\n")
-    print(f"| configuration | {header} |\n|---|" + "---|" * len(checkpoints))
-    results = {}
-    for config in args.configs:
-        results[config] = run(config, args.seeds, checkpoints, optimum)
-        cells = " | ".join(f"{r['rel']:.1e} [{r['last']:.1e}] ({r['wall']:.1f} s)" for r in results[config].values())
-        print(f"| {config} | {cells} |", flush=True)
-    if "two_point" in results:
-        r = results["two_point"]
-        print()
-        for steps, bound in [(2e5, 1e-2), (4e6, 1e-4)]:
-            if steps in r:
-                verdict = "PASS" if r[steps]["rel"] <= bound else "FAIL"
-                print(f"two_point at {steps:.0e}: median {r[steps]['rel']:.2e} (worst seed {r[steps]['worst']:.2e}) "
-                      f"<= {bound:g}: {verdict}")
-        if 4e6 in r:
-            print(f"two_point 4e6 wall: {r[4e6]['wall']:.2f} s < 10 s: {'PASS' if r[4e6]['wall'] < 10 else 'FAIL'}")
+    print(f"Median over seeds 0–{args.seeds - 1} of the relative error of the returned (averaged) policy "
+          f"[worst seed] (median wall s, one thread per run, {args.workers} run(s) at a time)\n")
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        for name in args.systems:
+            checkpoints = sorted(args.checkpoints or CHECKPOINTS["paper" if name == "paper" else "random"])
+            header = " | ".join(f"{c:.0e} steps" for c in checkpoints)
+            print(f"**{name}**\n\n| configuration | {header} |\n|---|" + "---|" * len(checkpoints), flush=True)
+            for config in args.configs:
+                rows = list(pool.map(one_run, [(name, config, seed, checkpoints) for seed in range(args.seeds)]))
+                result = summary(rows, checkpoints)
+                cells = " | ".join(f"{r['rel']:.1e} [{r['worst']:.1e}] ({r['wall']:.0f} s)" for r in result.values())
+                print(f"| {config} | {cells} |", flush=True)
+                if config == "two_point":
+                    for (system, steps), bound in TARGETS.items():
+                        if system == name and steps in result:
+                            verdict = "PASS" if result[steps]["rel"] <= bound else "FAIL"
+                            print(f"  target {name} at {steps:.0e}: median {result[steps]['rel']:.2e} <= {bound:g}: "
+                                  f"{verdict}", flush=True)
+            print()
     if args.check:
-        check_budget_independence(optimum)
+        check_budget_independence()
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ import torch
 
 from torch_lq import exact
 from torch_lq.collectors import PerturbedRolloutCollector
+from torch_lq.collectors.perturbed import orthogonal_perturbations
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.objectives.pathwise_cv import PathwiseControlVariate, trajectory_moments
 from torch_lq.objectives.sbrpg import SBRPGLoss
@@ -23,13 +24,14 @@ def horizon_of(system: LQSystem) -> int:
     return 12 if system.gamma == 0.5 else 79
 
 
-def estimates(system, K, Sigma, *, rollouts, batches, control_variates, seed=0):
+def estimates(system, K, Sigma, *, rollouts, batches, control_variates, seed=0, orthogonal=True):
     """Consecutive batches at a fixed policy from one loss (the pathwise fit carries over between them)."""
     l = horizon_of(system)
     policy = GaussianLinearPolicy(K=K, Sigma=Sigma)
     env = PerturbedRolloutCollector.make_env(system, rollouts=rollouts, seed=0)
     collector = PerturbedRolloutCollector(env, policy, frames_per_batch=4 * rollouts * l, max_frames_per_traj=l,
-                                          gamma=system.gamma, tau=system.tau, store_rollouts=True, seed=seed)
+                                          gamma=system.gamma, tau=system.tau, store_rollouts=True, seed=seed,
+                                          orthogonal=orthogonal)
     loss = SBRPGLoss(policy, gamma=system.gamma, tau=system.tau, control_variates=control_variates)
     return [loss(collector.rollout()) for _ in range(batches)]
 
@@ -121,16 +123,52 @@ POINTS = {
 }
 
 
+class TestOrthogonalPerturbations:
+    @pytest.mark.parametrize("lower", [False, True])
+    def test_blocks_norms_and_second_moment(self, lower):
+        """Norm r; the even and the odd matrices each in blocks of d orthogonal directions; E[δδᵀ] = r²/d·I
+        (over 4000 draws, within 5 standard errors)."""
+        g = torch.Generator().manual_seed(0)
+        n, k, r = 3, 3 if lower else 2, 0.3
+        d = n * (n + 1) // 2 if lower else n * k
+        count = 4000
+        delta = orthogonal_perturbations(count, (n, k), r, generator=g, lower_triangular=lower)
+        flat = delta.flatten(1)
+        torch.testing.assert_close(flat.norm(dim=1), torch.full((count,), r, dtype=D))
+        if lower:
+            assert not delta.triu(1).any()
+            flat = flat[:, torch.tril(torch.ones(n, n, dtype=torch.bool)).flatten()]
+        for half in (flat[0::2], flat[1::2]):
+            gram = half[:d] @ half[:d].mT
+            torch.testing.assert_close(gram, r ** 2 * torch.eye(d, dtype=D), rtol=0, atol=1e-12)
+        outer = flat.unsqueeze(-1) * flat.unsqueeze(-2)
+        z = (outer.mean(0) - r ** 2 / d * torch.eye(d, dtype=D)) / (outer.std(0) / count ** 0.5 + 1e-30)
+        assert z.abs().max() < 5
+
+
 class TestPathwiseEstimator:
     @pytest.mark.parametrize("point", list(POINTS))
     def test_within_five_standard_errors(self, point):
-        """Averaged over 40 consecutive batches (the fit carried over), ĝ_K and Ĝ match the exact
-        gradients of the l-step objective (r = 0.02: the smoothing bias is far below the standard error)."""
+        """Averaged over 40 consecutive batches (the fit carried over) of orthogonal perturbation blocks, ĝ_K
+        and Ĝ match the exact gradients of the l-step objective (r = 0.02: the smoothing bias is far below the
+        standard error)."""
         make, at = POINTS[point]
         system = make()
         K, Sigma = at(system)
         grad_K, grad_Sigma = exact_gradients(system, K, Sigma)
         outs = estimates(system, K, Sigma, rollouts=100, batches=40, control_variates="pathwise")
+        assert z_scores([o["grad_K"] for o in outs], grad_K).abs().max() < 5
+        assert z_scores([o["grad_Sigma"] for o in outs], grad_Sigma).abs().max() < 5
+
+    @pytest.mark.parametrize("point", ["paper, initial policy", "8x4, initial policy"])
+    def test_noise_control_variates_on_orthogonal_blocks(self, point):
+        """The cross-fitted noise control variates stay unbiased on orthogonal blocks (their even/odd halves
+        are independent)."""
+        make, at = POINTS[point]
+        system = make()
+        K, Sigma = at(system)
+        grad_K, grad_Sigma = exact_gradients(system, K, Sigma)
+        outs = estimates(system, K, Sigma, rollouts=100, batches=40, control_variates="noise")
         assert z_scores([o["grad_K"] for o in outs], grad_K).abs().max() < 5
         assert z_scores([o["grad_Sigma"] for o in outs], grad_Sigma).abs().max() < 5
 
@@ -142,8 +180,10 @@ class TestPathwiseEstimator:
         system = make()
         K, Sigma = at(system)
         grad_K, grad_Sigma = exact_gradients(system, K, Sigma)
-        ours = estimates(system, K, Sigma, rollouts=100, batches=batches + 5, control_variates="pathwise")[5:]
-        noise = estimates(system, K, Sigma, rollouts=100, batches=batches, control_variates="noise", seed=1)
+        ours = estimates(system, K, Sigma, rollouts=100, batches=batches + 5, control_variates="pathwise",
+                         orthogonal=False)[5:]
+        noise = estimates(system, K, Sigma, rollouts=100, batches=batches, control_variates="noise", seed=1,
+                          orthogonal=False)
         for key, target in (("grad_K", grad_K), ("grad_Sigma", grad_Sigma)):
             assert mse([o[key] for o in ours], target) < bound * mse([o[key] for o in noise], target)
 
@@ -177,3 +217,14 @@ class TestLossOptions:
         with pytest.raises(ValueError, match="observation"):
             loss(collector.rollout())
         assert "observation" in loss.in_keys and "discounted_noise_state" not in loss.in_keys
+
+
+@pytest.mark.slow
+def test_defaults_reach_1e_3_on_8x4_at_1e7_steps():
+    """Issue 15: the library defaults (no per-system setting) on the random 8×4 system, median of seeds 0–2."""
+    from torch_lq.trainers.sbrpg import train_sbrpg
+    system = random_8x4()
+    optimum = exact.solve_riccati(system)
+    errors = sorted(train_sbrpg(system, budget=10_000_000, seed=seed, optimum=optimum).relative_error
+                    for seed in range(3))
+    assert errors[1] <= 1e-3, errors

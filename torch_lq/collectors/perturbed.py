@@ -9,6 +9,9 @@ Each batch evaluates M random perturbations of the current policy (K, Σ = L L�
   antithetic pair whose cost difference carries no noise that the perturbation did not cause.
 - ``one_point`` (the paper's): 2M rollouts ``[K+U_i, (K, L+V_i)]`` on independent noise.
 
+The U_i (and the V_i) are independent (the paper's), or with ``orthogonal=True`` drawn in blocks of
+mutually orthogonal directions (:func:`orthogonal_perturbations`; each still uniform on its sphere).
+
 Design (why a :class:`~torchrl.collectors.BaseCollector` subclass and not a stock ``Collector``
 over an environment that carries the perturbation in its state): the stock collector steps the
 environment through TensorDicts, about 100–200 µs of Python per step (measured with TorchRL 0.14.1),
@@ -38,7 +41,7 @@ from torch_lq.envs import LQEnv
 from torch_lq.modules import GaussianLinearPolicy
 
 __all__ = ["ESTIMATORS", "DEFAULT_RADIUS", "PerturbedRolloutCollector", "rollout_statistics",
-           "sphere_perturbations", "crn_blocks"]
+           "sphere_perturbations", "orthogonal_perturbations", "crn_blocks"]
 
 #: The zeroth-order gradient estimators: antithetic on common random numbers, and the paper's.
 ESTIMATORS = ("two_point", "one_point")
@@ -112,6 +115,45 @@ def sphere_perturbations(count: int, shape: Sequence[int], radius: float, *, gen
         Z = Z.tril()
     norms = Z.flatten(1).norm(dim=1).clamp_min(torch.finfo(dtype).tiny)
     return Z * (radius / norms).view(-1, *(1,) * len(shape))
+
+
+def orthogonal_perturbations(count: int, shape: Sequence[int], radius: float, *, generator: torch.Generator,
+                             dtype: torch.dtype = torch.float64, device=None,
+                             lower_triangular: bool = False) -> torch.Tensor:
+    """``count`` matrices [count, *shape] of Frobenius norm ``radius`` in orthogonal blocks (docs/theory.md §8).
+
+    The even-indexed and the odd-indexed matrices are two independent sequences, each made of
+    consecutive blocks of min(d, left) mutually orthogonal directions (d = the dimension of the
+    space: the number of entries, or n(n+1)/2 with ``lower_triangular``), each block the first rows
+    of a Haar-random orthogonal matrix (QR of a Gaussian with the signs of R's diagonal).  So every
+    matrix is uniform on the sphere, as in :func:`sphere_perturbations`, and each estimate term stays
+    unbiased, while a block's directions do not repeat: the two-point estimate Σ_i ⟨g, U_i⟩U_i of a
+    full block is d/r²·g exactly.  The two halves are independent so that an estimate cross-fitted
+    between the even and the odd pairs (the loss's control variates) stays unbiased.
+    """
+    if lower_triangular:
+        rows, cols = torch.tril_indices(shape[-2], shape[-1], device=device)
+        dim = len(rows)
+    else:
+        dim = math.prod(shape)
+
+    def frames(k: int) -> torch.Tensor:
+        blocks = []
+        while k > 0:
+            size = min(dim, k)
+            Q, R = torch.linalg.qr(torch.randn(dim, size, generator=generator, dtype=dtype, device=device))
+            blocks.append((Q * torch.sgn(R.diagonal()).view(1, -1)).mT)
+            k -= size
+        return torch.cat(blocks) if blocks else torch.empty(0, dim, dtype=dtype, device=device)
+
+    flat = torch.empty(count, dim, dtype=dtype, device=device)
+    flat[0::2], flat[1::2] = frames((count + 1) // 2), frames(count // 2)
+    flat = radius * flat
+    if not lower_triangular:
+        return flat.view(count, *shape)
+    out = torch.zeros(count, *shape, dtype=dtype, device=device)
+    out[:, rows, cols] = flat
+    return out
 
 
 def rollout_statistics(env: LQEnv, K: torch.Tensor, L: torch.Tensor, *, horizon: int, gamma: float, tau: float,
@@ -206,6 +248,8 @@ class PerturbedRolloutCollector(BaseCollector):
         total_frames: stop before a batch that would exceed this many environment steps
             (a hard cap, unlike TorchRL's ``Collector``, which rounds up); −1: never stop.
         store_rollouts: also store the raw per-step observation, action, reward, log-prob.
+        orthogonal: draw the perturbations in orthogonal blocks (:func:`orthogonal_perturbations`)
+            instead of independently (:func:`sphere_perturbations`, the paper's).
         seed: if given, :meth:`set_seed` is called with it.
         policy_factory, create_env_kwargs, postproc, worker_idx, pre_collect_hook,
         post_collect_hook: as in TorchRL's collectors (used under ``MultiSyncCollector`` and
@@ -262,7 +306,7 @@ class PerturbedRolloutCollector(BaseCollector):
     def __init__(self, create_env_fn: LQEnv | Callable[..., LQEnv], policy: GaussianLinearPolicy | None = None, *,
                  frames_per_batch: int, max_frames_per_traj: int, gamma: float, tau: float, radius=None,
                  estimator: str = "two_point", total_frames: int = -1, store_rollouts: bool = False,
-                 seed: int | None = None, policy_factory: Callable[[], GaussianLinearPolicy] | None = None,
+                 orthogonal: bool = False, seed: int | None = None, policy_factory: Callable[[], GaussianLinearPolicy] | None = None,
                  create_env_kwargs: dict | None = None, postproc: Callable | None = None,
                  worker_idx: int | None = None, pre_collect_hook: Callable | None = None,
                  post_collect_hook: Callable | None = None, **torchrl_options) -> None:
@@ -286,6 +330,9 @@ class PerturbedRolloutCollector(BaseCollector):
         self.total_frames = int(total_frames)
         self.frames_per_batch = self.requested_frames_per_batch = int(frames_per_batch)
         self.store_rollouts, self.postproc, self.worker_idx = bool(store_rollouts), postproc, worker_idx
+        if not isinstance(orthogonal, bool):
+            raise ValueError(f"orthogonal must be True or False, got {orthogonal!r}")
+        self.orthogonal = orthogonal
         self.init_random_frames = 0
         self.trust_policy, self.compiled_policy, self.cudagraphed_policy = True, False, False
         self._use_buffers = False          # a fresh TensorDict per batch (MultiSyncCollector reads this)
@@ -376,8 +423,9 @@ class PerturbedRolloutCollector(BaseCollector):
         """(ΔK [B, n, m], ΔL [B, n, n]) of one batch in the estimator's block layout."""
         M, n, m = self.rollouts, self.env.action_dim, self.env.state_dim
         opts = dict(generator=self._generator, dtype=self.env.dtype, device=self.env.device)
-        U = sphere_perturbations(M, (n, m), self.radius[0], **opts)
-        V = sphere_perturbations(M, (n, n), self.radius[1], lower_triangular=True, **opts)
+        draw = orthogonal_perturbations if self.orthogonal else sphere_perturbations
+        U = draw(M, (n, m), self.radius[0], **opts)
+        V = draw(M, (n, n), self.radius[1], lower_triangular=True, **opts)
         zU, zV = torch.zeros_like(U), torch.zeros_like(V)
         if self.estimator == "two_point":
             return torch.cat([U, -U, zU, zU]), torch.cat([zV, zV, V, -V])
@@ -479,5 +527,5 @@ class PerturbedRolloutCollector(BaseCollector):
 
     def __repr__(self) -> str:
         return (f"PerturbedRolloutCollector(estimator={self.estimator!r}, rollouts={self.rollouts}, "
-                f"horizon={self.horizon}, radius={self.radius}, frames_per_batch={self.frames_per_batch}, "
+                f"horizon={self.horizon}, radius={self.radius}, orthogonal={self.orthogonal}, frames_per_batch={self.frames_per_batch}, "
                 f"total_frames={self.total_frames})")

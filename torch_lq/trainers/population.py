@@ -181,6 +181,12 @@ class PopulationSBRPGTrainer:
         unknown = sorted(set(settings) - set(DEFAULTS))
         if unknown:
             raise TypeError(f"PopulationSBRPGTrainer got unexpected keyword argument(s) {unknown}")
+        if settings.get("orthogonal", False):
+            raise ValueError("orthogonal=True is not available in the population trainer (independent directions "
+                             "only); use train_sbrpg for it")
+        # not SBRPGTrainer's defaults (pathwise control variates, orthogonal blocks), which are not implemented here
+        noise = "noise" if settings.get("estimator", DEFAULTS["estimator"]) == "two_point" else "none"
+        settings = {"control_variates": noise, **settings, "orthogonal": False}
         cache, out = {}, []
         for values in zip(*(per[name] for name in PER_LEARNER)):
             key = repr(values)
@@ -189,7 +195,7 @@ class PopulationSBRPGTrainer:
             out.append((values, cache[key]))
         base = dict(out[0][1])
         # SBRPGTrainer.settings keeps bool(control_variates); the mode is read from the argument itself
-        mode = settings.get("control_variates", DEFAULTS["control_variates"])
+        mode = settings["control_variates"]
         modes = {None: base["estimator"] == "two_point", False: False, True: True, "none": False, "noise": True}
         if not any(mode is key or (isinstance(mode, str) and mode == key) for key in modes):
             raise ValueError(f"control_variates={mode!r} is not available in the population trainer (only the "
@@ -199,7 +205,7 @@ class PopulationSBRPGTrainer:
             raise ValueError("control_variates need estimator='two_point' (antithetic pairs on common random numbers)")
         known = {"budget", "rollouts", "horizon", "estimator", "pullback", "radius", "step_rule", "lr_K", "lr_Sigma",
                  "decay", "decay_start", "averaging", "curvature_ema", "probe_rollouts", "max_increase",
-                 "max_retries", "control_variates", "divergence_factor"}
+                 "max_retries", "control_variates", "orthogonal", "divergence_factor"}
         extra = sorted(set(base) - known)
         if extra:
             raise ValueError(f"SBRPGTrainer has settings the population trainer does not implement: {extra}")
@@ -212,15 +218,18 @@ class PopulationSBRPGTrainer:
         return tuple(torch.Generator(device=self.device).manual_seed(d) for d in derived)
 
     # ------------------------------------------------------------------ random draws
-    def _noise(self, mask: list[bool], count: int, blocks: int, which: int) -> tuple[torch.Tensor, ...]:
+    def _noise(self, mask: list[bool], count: int, blocks: int, which: int,
+               only: bool = False) -> tuple[torch.Tensor, ...]:
         """x0 [S, blocks, count, m], ε [l, S, blocks, count, n], noise [l, S, blocks, count, d] from each
-        learner's generator ``which`` (zeros for learners not in ``mask``)."""
+        learner's generator ``which`` (zeros for learners not in ``mask``; ``only``: the learners of
+        ``mask`` alone, in place of S)."""
         m, n, d, l = self.K.shape[-1], self.K.shape[-2], self.kernel.noise_dim, self.l
         width = m + l * (n + d)
         opts = dict(dtype=self.dtype, device=self.device)
         zero = torch.zeros(blocks * count, width, **opts)
         Z = torch.stack([torch.randn(blocks * count, width, generator=gen[which], **opts) if on else zero
-                         for on, gen in zip(mask, self._generators)]).view(self.S, blocks, count, width)
+                         for on, gen in zip(mask, self._generators) if on or not only])
+        Z = Z.view(Z.shape[0], blocks, count, width)
         x0 = Z[..., :m] @ self.kernel.initial_factor.mT
         eps = Z[..., m:m + l * n].unflatten(-1, (l, n)).movedim(-2, 0)
         noise = Z[..., m + l * n:].unflatten(-1, (l, d)).movedim(-2, 0)
@@ -396,13 +405,18 @@ class PopulationSBRPGTrainer:
 
     @torch.no_grad()
     def _cost_test(self, test, K_old, L_old, K_new, L_new) -> torch.Tensor:
-        """Mean cost increase of (K', L') over (K, L) on P common-random-number rollouts ≤ κ·mean|f̂| [S]."""
-        x0, eps, noise = self._noise(test.tolist(), self.P, 1, 2)
-        K = torch.stack([K_old, K_new], 1)[:, :, None]
-        L = torch.stack([L_old, L_new], 1)[:, :, None]
+        """Mean cost increase of (K', L') over (K, L) on P common-random-number rollouts ≤ κ·mean|f̂| [S]
+        (False outside ``test``).  Only the learners under test are rolled out: in a large population a
+        few learners retry while the others have moved on."""
+        mask = test.tolist()
+        idx = test.nonzero().flatten()
+        x0, eps, noise = self._noise(mask, self.P, 1, 2, only=True)
+        K = torch.stack([K_old[idx], K_new[idx]], 1)[:, :, None]
+        L = torch.stack([L_old[idx], L_new[idx]], 1)[:, :, None]
         f = self.kernel(x0, eps, noise, K, L)[0]
         increase = (f[:, 1] - f[:, 0]).mean(-1)
-        return torch.isfinite(increase) & (increase <= self.settings["max_increase"] * f[:, 0].abs().mean(-1))
+        passed = torch.isfinite(increase) & (increase <= self.settings["max_increase"] * f[:, 0].abs().mean(-1))
+        return torch.zeros_like(test).index_put_((idx,), passed)
 
     def _finish(self, mask) -> None:
         self.iteration += mask

@@ -19,9 +19,14 @@ the exact cost; never to choose a step):
   with c₁ = ``lr_K``, c₂ = ``lr_Sigma`` (default ½: near the optimum both steps then contract the
   error by about ½ per iteration) and the decay s_t = (t₀/(t₀+t))^α (α = ``decay`` = 0.75,
   t₀ = ``decay_start`` = 20 iterations).  ``step_rule="fixed"``: η₁ = c₁ s_t, η₂ = c₂ s_t.
-- **Variance reduction**: antithetic pairs on common random numbers (``two_point``) with the
-  loss's control variates from the policy's own noise (``control_variates``, on by default for
-  ``two_point``; 10× lower error at a given budget on the paper's system).
+- **Variance reduction**: antithetic pairs on common random numbers (``two_point``) in orthogonal
+  blocks of directions (``orthogonal``, default; :func:`~torch_lq.collectors.perturbed.orthogonal_perturbations`)
+  with the loss's pathwise control variates (``control_variates="pathwise"``, the default for
+  ``two_point``; :mod:`torch_lq.objectives.pathwise_cv`).  Issue 15's measurements (median of
+  seeds, 10⁷ steps): on the random 16×8 system 2.3e-2 → 2.0e-3, on 8×4 7e-4 → 2.6e-4 (the
+  transient is several times shorter: the orthogonal blocks remove most of the direction-sampling
+  noise while the gradient is large, the control variates most of the dynamics noise near the optimum).
+  ``control_variates="noise"`` and ``orthogonal=False`` are the earlier defaults.
 - **Iterate averaging** beats the noise floor of the last iterate: the returned policy is the
   polynomial-decay (Polyak–Ruppert) average θ̄_t = (1 − w_t) θ̄_{t−1} + w_t θ_t, w_t = (q+1)/(t+q)
   (q = ``averaging`` = 2; weights ∝ t², an anytime version of averaging the last part of the run),
@@ -95,7 +100,7 @@ HORIZON_TOLERANCE = 2.0 ** -12
 #: cost test, η₁ = η₂ = 0.05 diverged within 40 iterations, 0.02 and 0.01 did not (4 seeds, 4·10⁶ steps);
 #: 0.01, the safer, ends at 1–9 % relative error, the paper's "about 5 %".
 PAPER_SETTINGS = dict(estimator="one_point", pullback="paper", step_rule="fixed", lr_K=0.01, lr_Sigma=0.01,
-                      radius=0.1, decay=0.0, averaging=None, probe_rollouts=0)
+                      radius=0.1, decay=0.0, averaging=None, probe_rollouts=0, orthogonal=False)
 
 
 def default_horizon(gamma: float) -> int:
@@ -131,7 +136,9 @@ class SBRPGTrainer:
         probe_rollouts: P of the common-random-number cost test (default M // 4; 0 disables it).
         max_increase: κ, the relative cost increase that counts as an explosion.
         max_retries: halvings tried per iteration before the step is skipped.
-        control_variates: the loss's noise control variates (default: on for ``two_point``).
+        control_variates: the loss's control variates, ``"none"``/False, ``"noise"``/True or ``"pathwise"``
+            (default: ``"pathwise"`` for ``two_point``, ``"none"`` for ``one_point``).
+        orthogonal: draw the perturbations in orthogonal blocks (default) rather than independently.
         divergence_factor: a batch whose mean cost exceeds the lowest measured so far by more than
             this times its magnitude ends the run (module docstring, *Divergence*).
         K0, Sigma0: initial policy (default K = 0, Σ = 0.5·I); K0 must be admissible (checked with the
@@ -152,8 +159,8 @@ class SBRPGTrainer:
                  estimator: str = "two_point", pullback: str = "cholesky", step_rule: str = "normalized",
                  lr_K: float = 0.5, lr_Sigma: float = 0.5, decay: float = 0.75, decay_start: int = 20,
                  averaging: float | None = 2.0, curvature_ema: float = 0.1, probe_rollouts: int | None = None,
-                 max_increase: float = 0.25, max_retries: int = 10, control_variates: bool | None = None,
-                 divergence_factor: float = 100.0, K0=None, Sigma0=None, seed: int = 0) -> None:
+                 max_increase: float = 0.25, max_retries: int = 10,
+                 control_variates: bool | str | None = None, orthogonal: bool = True, divergence_factor: float = 100.0, K0=None, Sigma0=None, seed: int = 0) -> None:
         if not isinstance(system, LQSystem):
             raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
         if step_rule not in STEP_RULES:
@@ -175,17 +182,18 @@ class SBRPGTrainer:
         check_seed("seed", seed)
         probe = max(1, self.rollouts // 4) if probe_rollouts is None else _check_int("probe_rollouts", probe_rollouts,
                                                                                      low=0)
+        if control_variates is None:
+            control_variates = "pathwise" if estimator == "two_point" else "none"
         self.system = system
         self.policy = initial_policy(system, K0, Sigma0)
         env = PerturbedRolloutCollector.make_env(system, rollouts=self.rollouts, estimator=estimator)
         self.collector = PerturbedRolloutCollector(
             env, self.policy, frames_per_batch=crn_blocks(estimator) * self.rollouts * self.horizon,
-            max_frames_per_traj=self.horizon, gamma=system.gamma, tau=system.tau, radius=radius, estimator=estimator)
+            max_frames_per_traj=self.horizon, gamma=system.gamma, tau=system.tau, radius=radius, estimator=estimator,
+            orthogonal=orthogonal, store_rollouts=control_variates == "pathwise")
         probe_seed = self.collector.set_seed(seed)
         self.probe_env = LQEnv(system, batch_size=(2 * probe,), seed=probe_seed, common_random_numbers=2) \
             if probe else None
-        if control_variates is None:
-            control_variates = estimator == "two_point"
         self.loss = SBRPGLoss(self.policy, gamma=system.gamma, tau=system.tau, pullback=pullback,
                               control_variates=control_variates)
         self.optimizer = PolicyOptimizer(self.policy, lr_K=self.lr_K, lr_Sigma=self.lr_Sigma)
@@ -198,7 +206,8 @@ class SBRPGTrainer:
                              lr_K=self.lr_K, lr_Sigma=self.lr_Sigma, decay=self.decay, decay_start=self.decay_start,
                              averaging=self.averaging, curvature_ema=self.curvature_ema, probe_rollouts=probe,
                              max_increase=self.max_increase, max_retries=self.max_retries,
-                             control_variates=bool(control_variates), divergence_factor=self.divergence_factor)
+                             control_variates=self.loss.control_variates, orthogonal=orthogonal,
+                             divergence_factor=self.divergence_factor)
         self._batches = iter(self.collector)
         self.iteration, self.probe_steps, self.scale, self.rejected = 0, 0, 1.0, 0
         self.diverged_batches = 0
@@ -391,7 +400,12 @@ class SBRPGTrainer:
                        probe_rng=None if self.probe_env is None else self.probe_env.rng.get_state())
         return copy.deepcopy(OrderedDict(settings=self.settings, policy=self.policy.state_dict(),
                                          optimizer=self.optimizer.state_dict(),
-                                         collector=self.collector.state_dict(), trainer=trainer))
+                                         collector=self.collector.state_dict(), loss=self._loss_state(),
+                                         trainer=trainer))
+
+    def _loss_state(self) -> dict:
+        """The loss's own state: the pathwise control variates' running normal equations (empty otherwise)."""
+        return {k: v for k, v in self.loss.state_dict().items() if k.startswith("pathwise")}
 
     def load_state_dict(self, state: dict) -> None:
         """Continue from :meth:`state_dict` (ValueError naming the first setting that differs)."""
@@ -399,6 +413,7 @@ class SBRPGTrainer:
         self.policy.load_state_dict(state["policy"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.collector.load_state_dict(state["collector"])
+        self.loss.load_state_dict({**self.loss.state_dict(), **state["loss"]})
         t = state["trainer"]
         self.iteration, self.probe_steps, self.scale, self.rejected = (int(t["iteration"]), int(t["probe_steps"]),
                                                                       float(t["scale"]), int(t["rejected"]))
