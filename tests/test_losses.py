@@ -118,3 +118,17 @@ class TestKeys:
         assert first.in_keys == [] and second.in_keys == []
         first.out_keys.append("extra")
         assert "extra" not in first.out_keys and "extra" not in second.out_keys
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    (dict(gamma=1.0), ValueError, r"^gamma must lie in the open interval \(0, 1\), got 1.0$"),
+    (dict(tau=-0.1), ValueError, "^tau must be a finite number ≥ 0, got -0.1$"),
+    (dict(tau="0.1"), TypeError, "^tau must be a real number, got str '0.1'$"),
+    (dict(pullback="sqrt"), ValueError, "^pullback must be one of 'cholesky', 'paper', got str 'sqrt'$"),
+    (dict(control_variates="pathwise", lags=0), ValueError, "^lags must be a positive integer, got 0$"),
+])
+def test_sbrpg_loss_arguments_are_refused_by_name(kwargs, error, match):
+    from torch_lq.objectives import SBRPGLoss
+
+    with pytest.raises(error, match=match):
+        SBRPGLoss(GaussianLinearPolicy(3, 1), **(dict(gamma=0.5, tau=0.1) | kwargs))

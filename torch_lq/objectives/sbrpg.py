@@ -8,6 +8,7 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
+from torch_lq import _validation as V
 from torch_lq.errors import DivergedRolloutError
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
 from torch_lq.modules.policy import GaussianLinearPolicy
@@ -154,18 +155,13 @@ class SBRPGLoss(LossModule):
             raise TypeError(f"policy must be a GaussianLinearPolicy, got {type(policy).__name__}")
         if policy.K.ndim != 2:
             raise ValueError(f"policy.K must have shape [n, m] (no population dims), got {tuple(policy.K.shape)}")
-        if pullback not in PULLBACKS:
-            raise ValueError(f"pullback must be one of {PULLBACKS}, got {pullback!r}")
-        if not 0.0 < gamma < 1.0:
-            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
-        if tau < 0:
-            raise ValueError(f"tau must be ≥ 0, got {tau!r}")
+        V.check_choice("pullback", pullback, PULLBACKS)
+        gamma, tau = V.check_gamma(gamma), V.check_number("tau", tau, low=0.0)
         mode = {False: "none", True: "noise"}[control_variates] if isinstance(control_variates, bool) \
             else control_variates
         if mode not in CONTROL_VARIATES:
             raise ValueError(f"control_variates must be a bool or one of {CONTROL_VARIATES}, got {control_variates!r}")
-        if isinstance(lags, bool) or not isinstance(lags, int) or lags < 1:
-            raise ValueError(f"lags must be a positive integer, got {lags!r}")
+        lags = V.check_int("lags", lags)
         super().__init__()
         self.convert_to_functional(policy, "actor_network")
         self.gamma, self.tau, self.pullback = float(gamma), float(tau), pullback
