@@ -35,6 +35,7 @@ import warnings
 
 import torch
 
+from torch_lq import _validation as V
 from torch_lq.envs import LQEnv
 
 __all__ = ["RolloutKernel", "rollout_sums", "rollout_sums_fused"]
@@ -151,14 +152,9 @@ class RolloutKernel:
 
     def __init__(self, system, *, horizon: int, gamma: float, tau: float, dtype: torch.dtype | None = None,
                  device=None, compile: bool | None = None) -> None:
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
-        if not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau >= 0):
-            raise ValueError(f"tau must be a finite number ≥ 0, got {tau!r}")
-        if not (isinstance(gamma, (int, float)) and 0 < gamma <= 1):
-            raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
-        if compile not in (None, True, False):
-            raise ValueError(f"compile must be True, False or None (automatic), got {compile!r}")
+        horizon, tau = V.check_int("horizon", horizon), V.check_number("tau", tau, low=0.0)
+        gamma = V.check_number("gamma", gamma, low=0.0, high=1.0, low_open=True)
+        V.check_choice("compile", compile, (None, True, False))
         env = system if isinstance(system, LQEnv) else LQEnv(system, dtype=dtype, device=device, seed=0)
         self.env = env
         self.dtype, self.device = env.dtype, env.device
