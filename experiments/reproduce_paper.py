@@ -71,31 +71,36 @@ def parse_args(argv=None) -> Args:
 
 
 # ------------------------------------------------------------------------------------------ the methods
-def _methods(args: Args) -> dict[str, tuple[bool, Callable[[LQSystem, int], TrainResult]]]:
-    """name -> (stochastic?, run(system, seed))."""
+def _methods(args: Args) -> dict[str, tuple[bool, Callable[[LQSystem, list[int]], list[TrainResult]]]]:
+    """name -> (stochastic?, run(system, seeds) -> one result per seed).  The SB-RPG variants train all
+    their seeds at once, as one population (:func:`~torch_lq.trainers.population.train_population`,
+    a history row per iteration)."""
+    from torch_lq.trainers.population import train_population
     from torch_lq.trainers.rpg import train_ipo, train_rpg
-    from torch_lq.trainers.sbrpg import PAPER_SETTINGS, train_sbrpg
+    from torch_lq.trainers.sbrpg import PAPER_SETTINGS
+
+    def population(**settings):
+        return lambda s, seeds: train_population(s, budget=args.sbrpg_budget, seeds=seeds, device=args.device,
+                                                 history_every=1, **settings)
 
     return {
-        "RPG (exact gradient)": (False, lambda s, seed: train_rpg(s, iterations=args.rpg_iterations)),
-        "IPO (policy iteration)": (False, lambda s, seed: train_ipo(s, iterations=args.ipo_iterations)),
-        "SB-RPG, paper (one-point, ½L⁻¹ĝ)": (True, lambda s, seed: train_sbrpg(
-            s.to(args.device), budget=args.sbrpg_budget, seed=seed, **PAPER_SETTINGS)),
-        "SB-RPG, torch_lq default (two-point CRN, Cholesky)": (True, lambda s, seed: train_sbrpg(
-            s.to(args.device), budget=args.sbrpg_budget, seed=seed)),
+        "RPG (exact gradient)": (False, lambda s, seeds: [train_rpg(s, iterations=args.rpg_iterations)]),
+        "IPO (policy iteration)": (False, lambda s, seeds: [train_ipo(s, iterations=args.ipo_iterations)]),
+        "SB-RPG, paper (one-point, ½L⁻¹ĝ)": (True, population(**PAPER_SETTINGS)),
+        "SB-RPG, torch_lq default (two-point CRN, Cholesky)": (True, population()),
     }
 
 
-def run_all(args: Args) -> tuple[dict[str, list[TrainResult]], exact.RiccatiSolution]:
+def run_all(args: Args) -> tuple[dict[str, list[TrainResult]], exact.RiccatiSolution, dict[str, float]]:
+    """Every method's results (one per seed), the optimum, and each method's wall time (all its seeds)."""
     system = LQSystem.paper()
     optimum = exact.solve_riccati(system)
-    methods = _methods(args)
-    jobs = [(name, seed) for name, (stochastic, _) in methods.items()
-            for seed in (range(args.seeds) if stochastic else [0])]
-    results: dict[str, list[TrainResult]] = {name: [] for name in methods}
-    for name, seed in tqdm.tqdm(jobs, desc="runs", unit="run"):
-        results[name].append(methods[name][1](system, seed))
-    return results, optimum
+    results, wall = {}, {}
+    for name, (stochastic, run) in tqdm.tqdm(_methods(args).items(), desc="methods", unit="method"):
+        start = time.perf_counter()
+        results[name] = run(system, list(range(args.seeds)) if stochastic else [0])
+        wall[name] = time.perf_counter() - start
+    return results, optimum, wall
 
 
 # ------------------------------------------------------------------------------------------ outputs
@@ -206,8 +211,7 @@ def main(argv=None) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    results, optimum = run_all(args)
-    wall = {name: sum(r.wall_s for r in runs) for name, runs in results.items()}
+    results, optimum, wall = run_all(args)
     write_curves(out / "curves.csv", results)
     summary = summarise(args, results, optimum, wall)
     summary["total_wall_s"] = time.perf_counter() - start

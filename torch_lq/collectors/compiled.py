@@ -167,7 +167,7 @@ class RolloutKernel:
         self.backend = "eager" if compile is False else "inductor"
         self.compile_error: str | None = None
         self.compile_seconds: float | None = None
-        self._compiled = None if compile is False else torch.compile(rollout_sums_fused, dynamic=False, fullgraph=True)
+        self._compiled = None if compile is False else torch.compile(rollout_sums_fused, fullgraph=True)
 
     @property
     def noise_dim(self) -> int:
