@@ -9,6 +9,7 @@ from torch_lq.trainers import api
 from torch_lq.trainers.api import ALGORITHMS, register_algorithm, train
 from torch_lq.trainers.common import TrainResult, progress_row
 from torch_lq import exact
+from torch_lq.system import LQSystem
 
 
 def test_registry_has_the_builtins():
@@ -17,6 +18,23 @@ def test_registry_has_the_builtins():
     assert ALGORITHMS["sbrpg"].takes_budget and not ALGORITHMS["rpg"].takes_budget
     assert {"rollouts", "horizon", "lr_K", "divergence_factor"} <= ALGORITHMS["sbrpg"].options
     assert "line_search" in ALGORITHMS["rpg"].options and "line_search" not in ALGORITHMS["sbrpg"].options
+
+
+def test_zo_is_registered_model_free_with_budget_and_seed():
+    zo = ALGORITHMS["zo"]
+    assert zo.takes_budget and zo.takes_seed and not zo.resumable and zo.check is not None
+    assert zo.options == {"horizon", "rollouts", "radius", "lr_K", "initial_state"}
+
+
+def test_sbrpg_refused_at_gamma_one_before_work(monkeypatch):
+    system = LQSystem(A=[[0.5]], B=[[1.0]], Q=[[1.0]], R=[[1.0]], gamma=1.0)
+    def work(*args, **kwargs):
+        raise AssertionError("the check or the trainer ran")
+
+    monkeypatch.setitem(ALGORITHMS, "sbrpg", dataclasses.replace(ALGORITHMS["sbrpg"], check=work, trainer=work))
+    with pytest.raises(ValueError, match=r"^algorithm 'sbrpg' needs gamma < 1: .*algorithm 'zo' \(--algo zo\)"):
+        api.prepare(system, "sbrpg", budget=100_000)
+    assert train(system, "zo", budget=100_000, options=dict(horizon=50)).admissible
 
 
 def test_register_algorithm_refuses_duplicates_and_common_arguments():

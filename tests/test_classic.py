@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import subprocess
 import sys
 from pathlib import Path
 
@@ -26,9 +27,14 @@ from torch_lq.collectors.deterministic import DeterministicRollouts
 from torch_lq.envs import LQEnv
 from torch_lq.errors import DivergedRolloutError
 from torch_lq.evaluation.returns import monte_carlo_cost
-from torch_lq.modules import LinearPolicy
+from torch_lq.modules import GaussianLinearPolicy, LinearPolicy
+from torch_lq.objectives import IPOLoss, RPGLoss
 from torch_lq.objectives.zeroth_order import block_size, two_point_gradient
 from torch_lq.system import LQSystem
+from torch_lq.trainers import api
+from torch_lq.trainers.api import train
+from torch_lq.trainers.common import judge_admissible
+from torch_lq.trainers.rpg import train_ipo, train_rpg
 from torch_lq.trainers.zeroth_order import train_zeroth_order
 
 DATA = Path(__file__).resolve().parent.parent / "benchmarks" / "data"
@@ -406,3 +412,166 @@ def test_deterministic_rollouts_arguments_are_refused_by_name(two_state, kwargs,
         r.run(torch.zeros(4, 1, 2, dtype=torch.float64), **({"generator": torch.Generator()} | kwargs))
     with pytest.raises(ValueError, match="^radius must be a finite number > 0, got 0.0$"):
         two_point_gradient(r, torch.zeros(1, 2), samples=64, horizon=5, radius=0.0, generator=torch.Generator())
+
+
+# ---------------------------------------------------------------------------------------------
+def _discounted_noise_free(gamma: float = 0.9) -> LQSystem:
+    g = torch.Generator().manual_seed(21)
+    return LQSystem.random(3, 2, generator=g, additive=False, noise_scale=0.0, tau=0.0, gamma=gamma,
+                           target_radius=0.8)
+
+
+class TestDeterministicRPG:
+    """RPG with Σ = 0: eq. (4)'s K-step alone, S_K evaluated at Σ = 0 (τ = 0; γ = 1 included)."""
+
+    @pytest.mark.parametrize("which", ["2state", "discounted"])
+    def test_first_step_is_eq_4_at_zero_sigma(self, two_state, which):
+        system = _gravell(two_state) if which == "2state" else _discounted_noise_free()
+        n, m = system.action_dim, system.state_dim
+        zero = torch.zeros(n, n, dtype=torch.float64)
+        K0 = 0.3 * exact.solve_riccati(system).K
+        result = train_rpg(system, iterations=1, lr_K=0.05, K0=K0, Sigma0=zero)
+        Kr = K0.clone().requires_grad_()
+        (grad,) = torch.autograd.grad(exact.cost(system, Kr, zero), Kr)          # ∇_K f by autograd
+        S = exact.state_covariance(system, K0, zero)
+        expected = K0 - 0.05 * torch.linalg.solve(S, grad.mT).mT                   # K − η ∇_K f S⁻¹
+        assert float((result.K - expected).norm() / expected.norm()) < 1e-10
+        assert torch.equal(result.Sigma, zero) and result.history[0]["lr_Sigma"] == 0.0
+
+    def test_converges_at_gamma_one_from_the_default_start(self, two_state):
+        system = _gravell(two_state)                       # Σ0 omitted at γ = 1: the deterministic policy
+        result = train_rpg(system, iterations=200, lr_K=0.05)
+        assert result.relative_error < 1e-10 and torch.equal(result.Sigma, _zero_sigma(system))
+        assert train(system, "rpg", options=dict(iterations=200, lr_K=0.05)).admissible
+        with pytest.raises(exact.UnstableGainError, match=r"iteration 1: .*use a smaller lr_K$"):
+            train_rpg(system, iterations=5, lr_K=0.5)
+
+    def test_refusals(self, paper_system):
+        system = _discounted_noise_free()
+        zero = torch.zeros(2, 2, dtype=torch.float64)
+        with pytest.raises(ValueError, match=r"^line_search applies to a Gaussian policy only"):
+            train_rpg(system, Sigma0=zero, line_search=True)
+        with pytest.raises(ValueError, match=r"^Sigma0 = 0 \(the deterministic policy u = −Kx\) needs tau = 0"):
+            train_rpg(paper_system, Sigma0=torch.zeros(3, 3, dtype=torch.float64))
+        with pytest.raises(ValueError, match=r"^a LinearPolicy \(Sigma = 0\) needs tau = 0"):
+            RPGLoss(LinearPolicy(K=torch.zeros(3, 1, dtype=torch.float64)), paper_system)
+        # τ = 0, γ < 1 and Σ0 omitted: the Gaussian default Σ0 = 0.5·I as before
+        assert not torch.equal(train_rpg(system, iterations=1, lr_K=0.01, lr_Sigma=1e-4).Sigma, zero)
+
+
+class TestDeterministicIPO:
+    """IPO at τ = 0: Hewer/Kleinman policy iteration on u = −Kx, Σ* = 0."""
+
+    def test_first_step_is_hewer(self, two_state):
+        system = _gravell(two_state)
+        K0 = 0.5 * exact.solve_riccati(system).K
+        result = train_ipo(system, iterations=1, K0=K0)
+        # independent: the undiscounted Lyapunov equation of the noisy closed loop by a dense numpy solve
+        c = two_state
+        A, B, Q, R = (np.asarray(c[k], dtype=float) for k in ("A", "B", "Q", "R"))
+        Aa, Bb = np.asarray(c["Aa"], dtype=float), np.asarray(c["Bb"], dtype=float)
+        a, b = np.asarray(c["a"], dtype=float), np.asarray(c["b"], dtype=float)
+        Kp = -K0.numpy()                                                          # the peer's u = +Kx
+        Acl = A + B @ Kp
+        op = np.kron(Acl, Acl) + sum(a[i] * np.kron(Aa[:, :, i], Aa[:, :, i]) for i in range(a.size)) \
+            + sum(b[j] * np.kron(Bb[:, :, j] @ Kp, Bb[:, :, j] @ Kp) for j in range(b.size))
+        m = A.shape[0]
+        P = np.linalg.solve(np.eye(m * m) - op.T, (Q + Kp.T @ R @ Kp).reshape(-1)).reshape(m, m)
+        M = R + B.T @ P @ B + sum(b[j] * Bb[:, :, j].T @ P @ Bb[:, :, j] for j in range(b.size))
+        K1 = np.linalg.solve(M, B.T @ P @ A)                                      # ours: u = −K1 x
+        assert np.abs(result.K.numpy() - K1).max() <= 1e-10 * np.abs(K1).max()
+        assert torch.equal(result.Sigma, _zero_sigma(system)) and result.history[0]["Sigma_error"] == 0.0
+
+    @pytest.mark.parametrize("gamma", [1.0, 0.9])
+    @pytest.mark.parametrize("case", [c for c in DAREX.CASES if c.expect == "solve" and c.a.shape[0] <= 10
+                                      and max(abs(np.linalg.eigvals(c.a))) < 1],      # K = 0 stabilises
+                             ids=lambda c: c.name)
+    def test_against_scipy_on_noise_free_systems(self, case, gamma):
+        system = LQSystem(A=case.a, B=case.b, Q=case.q, R=case.r, gamma=gamma)
+        s = math.sqrt(gamma)
+        ref = sla.solve_discrete_are(s * case.a, s * case.b, case.q, case.r)     # the discount embedded for scipy
+        result = train_ipo(system, iterations=40)
+        assert torch.equal(result.Sigma, torch.zeros_like(result.Sigma))
+        P = exact.value_matrix(system, result.K).numpy()
+        assert np.abs(P - ref).max() <= case.rtol * np.abs(ref).max()
+
+    def test_refusals(self, paper_system):
+        system = _discounted_noise_free()
+        with pytest.raises(ValueError, match=r"^IPO at tau = 0 .* Sigma0 must be omitted or 0$"):
+            train_ipo(system, Sigma0=0.5 * torch.eye(2, dtype=torch.float64))
+        with pytest.raises(ValueError, match=r"^IPO with a GaussianLinearPolicy needs tau > 0"):
+            IPOLoss(GaussianLinearPolicy(K=torch.zeros(2, 3, dtype=torch.float64), Sigma=torch.eye(2)), system)
+        assert train_ipo(system).relative_error < 1e-12
+
+
+class TestAdmissibility:
+    """judge_admissible: mean-square stability is a property of K; Σ must be a covariance with a finite cost."""
+
+    def test_zero_sigma(self, two_state):
+        system, discounted = _gravell(two_state), _discounted_noise_free()
+        for s in (system, discounted):
+            K = exact.solve_riccati(s).K
+            zero = torch.zeros(s.action_dim, s.action_dim, dtype=torch.float64)
+            assert judge_admissible(s, K, zero)
+            assert not judge_admissible(s, 1e3 * torch.ones_like(K), zero)              # unstable K
+            assert not judge_admissible(s, K, -torch.eye(s.action_dim, dtype=torch.float64))   # indefinite Σ
+        K = exact.solve_riccati(system).K
+        assert not judge_admissible(system, K, 0.1 * torch.eye(1, dtype=torch.float64))     # γ = 1: Σ ≠ 0 infinite
+        K = exact.solve_riccati(discounted).K
+        assert judge_admissible(discounted, K, torch.diag(torch.tensor([0.3, 0.0], dtype=torch.float64)))  # PSD
+
+    def test_entropy_still_needs_positive_definite(self, paper_system):
+        K = exact.solve_riccati(paper_system).K
+        assert judge_admissible(paper_system, K, exact.solve_riccati(paper_system).Sigma)
+        assert not judge_admissible(paper_system, K, torch.zeros(3, 3, dtype=torch.float64))
+
+
+class TestZerothOrderAlgorithm:
+    """``zo`` in the registry: model-free, τ = 0 (γ = 1 allowed), through train() and the CLI."""
+
+    def test_train_api(self, two_state):
+        system = _gravell(two_state)
+        result = train(system, "zo", seed=1, budget=1_500_000, options=dict(horizon=200, rollouts=512, lr_K=0.1))
+        assert result.admissible and result.relative_error < 1e-3 and result.env_steps <= 1_500_000
+        assert result.history[0]["rel_error"] > 1.0 and torch.equal(result.Sigma, _zero_sigma(system))
+
+    def test_checks(self, two_state, paper_system):
+        system = _gravell(two_state)
+        with pytest.raises(ValueError, match="needs tau = 0"):
+            api.prepare(paper_system, "zo")
+        with pytest.raises(ValueError, match=r"^zo trains the deterministic policy u = −Kx: Sigma0 must be"):
+            api.prepare(system, "zo", Sigma0=[[0.5]])
+        with pytest.raises(exact.UnstableGainError, match="the initial gain K0 is not admissible"):
+            api.prepare(system, "zo", K0=[[-30.0, 0.0]])
+        with pytest.raises(ValueError, match=r"^rollouts must be an integer ≥ 16"):
+            api.prepare(system, "zo", options=dict(rollouts=8))
+        with pytest.raises(ValueError, match=r"^budget=1000 is below one iteration \(51200 environment steps"):
+            api.prepare(system, "zo", budget=1000)
+
+    def test_sbrpg_refused_at_gamma_one(self, two_state):
+        with pytest.raises(ValueError, match=r"^algorithm 'sbrpg' needs gamma < 1: .*--algo zo"):
+            api.prepare(_gravell(two_state), "sbrpg", budget=100_000)
+
+    def test_cli_subprocess(self, tmp_path, two_state):
+        path = tmp_path / "peer.json"
+        _gravell(two_state).save(path)
+        proc = subprocess.run([sys.executable, "-m", "torch_lq", "train", str(path), "--algo", "zo", "--budget",
+                               "1500000", "--horizon", "200", "--rollouts", "512", "--seed", "1", "--json"],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        out = json.loads(proc.stdout)
+        assert out["admissible"] and out["relative_error"] < 1e-3 and out["Sigma"] == [[0.0]]
+        assert out["env_steps"] <= 1_500_000
+
+    def test_cli_sbrpg_refused_and_ipo_from_a_policy_without_sigma(self, tmp_path, two_state, capsys):
+        from torch_lq.cli import main
+
+        path = tmp_path / "peer.json"
+        _gravell(two_state).save(path)
+        assert main(["train", str(path), "--algo", "sbrpg", "--budget", "100000", "--json"]) == 2
+        assert "--algo zo" in capsys.readouterr().err
+        policy = tmp_path / "policy.json"
+        policy.write_text(json.dumps({"K": [[0.0, 0.0]]}))                # no Sigma: the deterministic start
+        assert main(["train", str(path), "--algo", "ipo", "--init", str(policy), "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["relative_error"] < 1e-12 and out["Sigma"] == [[0.0]] and out["admissible"]

@@ -7,8 +7,11 @@ import sys
 import pytest
 import torch
 
+from torch_lq import exact
+from torch_lq.system import LQSystem
 from torch_lq.trainers.common import judge_admissible
 from torch_lq.trainers.sbrpg import PAPER_SETTINGS, SBRPGTrainer, train_sbrpg
+from torch_lq.trainers.zeroth_order import ZerothOrderLearner, check_zeroth_order
 
 
 def _stub_exact(monkeypatch) -> int:
@@ -40,6 +43,26 @@ def test_sbrpg_iterations_never_call_exact(paper_system, monkeypatch):
     assert sum(row["accepted"] for row in rows) >= 3
     monkeypatch.undo()
     assert judge_admissible(paper_system, *trainer.returned_parameters())
+
+
+def test_zo_iterations_never_call_exact(monkeypatch):
+    """The same guard for the deterministic zeroth-order learner ('zo'), on a γ = 1 system: its settings
+    (and the exact K0 check of the caller's input) first, then every iteration with exact stubbed."""
+    system = LQSystem(A=[[1.1, 0.2], [0.0, 0.7]], B=[[1.0], [0.5]], Q=[[1.0, 0.0], [0.0, 1.0]], R=[[1.0]],
+                      C=[[[0.2, 0.0], [0.0, 0.1]]], gamma=1.0)
+    K0 = torch.tensor([[0.8, 0.1]], dtype=torch.float64)
+    learner = ZerothOrderLearner(system, **check_zeroth_order(system, budget=200_000, horizon=100, rollouts=256,
+                                                              K0=K0))
+    cost0 = float(exact.cost(system, learner.K, torch.zeros(1, 1, dtype=torch.float64)))
+    assert _stub_exact(monkeypatch) > 20
+    steps = 0
+    while learner.step():
+        steps += 1
+    assert steps == 200_000 // (256 * 100) and learner.stopped is None
+    monkeypatch.undo()
+    zero = torch.zeros(1, 1, dtype=torch.float64)
+    assert judge_admissible(system, learner.K, zero)
+    assert float(exact.cost(system, learner.K, zero)) < cost0
 
 
 def test_divergence_detected_from_rollouts_alone(paper_system, monkeypatch):

@@ -102,9 +102,9 @@ def train_rpg(system: LQSystem, *, iterations: int = 250, lr_K: float | None = D
         metrics["rejected_steps"] = float(rejected)
         return metrics, scale * lr_K, scale * lr_Sigma
 
+    remedy = "use a smaller lr_K" if isinstance(policy, LinearPolicy) else "use smaller step sizes or line_search=True"
     return _train(system, policy, optimizer, optimum, iterations, update, logger, progress, "rpg", recorder,
-                  first_lrs=(lr_K, lr_Sigma),
-                  diverged="the step left the admissible set (f = +inf); use smaller step sizes or line_search=True")
+                  first_lrs=(lr_K, lr_Sigma), diverged=f"the step left the admissible set (f = +inf); {remedy}")
 
 
 def train_ipo(system: LQSystem, *, iterations: int = 10, K0=None, Sigma0=None,
