@@ -298,31 +298,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_positive_int, default=50, help="trajectory length L")
     p.add_argument("--seed", type=_seed, default=0, help="integer in [0, 2**63)")
 
-    p = command("train", "train a Gaussian linear policy with RPG, IPO or SB-RPG", _cmd_train)
+    p = command("train", "train a linear policy with RPG, IPO, SB-RPG, ZO or a registered algorithm", _cmd_train)
     p.add_argument("--algo", required=True, type=_algorithm, metavar="ALGO",
-                   help="rpg, ipo, sbrpg, or any algorithm registered with torch_lq.trainers.api.register_algorithm")
+                   help="rpg, ipo, sbrpg, zo, or any algorithm registered with "
+                        "torch_lq.trainers.api.register_algorithm")
     p.add_argument("--iterations", type=_positive_int, help="iterations (rpg: 250, ipo: 10)")
     p.add_argument("--lr-K", dest="lr_K", type=_positive_float,
-                   help="η₁ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised step, default 0.5)")
+                   help="η₁ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised step, default 0.5; "
+                        "zo: default 0.1)")
     p.add_argument("--lr-Sigma", dest="lr_Sigma", type=_positive_float,
                    help="η₂ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised step, default 0.5)")
-    p.add_argument("--init", metavar="POLICY", help="initial policy file (default K = 0, Σ = 0.5·I)")
+    p.add_argument("--init", metavar="POLICY",
+                   help="initial policy file (default K = 0, Σ = 0.5·I; τ = 0: Sigma may be omitted, "
+                        "the deterministic u = −Kx for rpg, ipo, zo)")
     p.add_argument("--line-search", action="store_true", help="rpg: Armijo backtracking on the exact cost")
     p.add_argument("--seed", type=_seed, default=0, help="integer in [0, 2**63) (algorithms that draw samples)")
     p.add_argument("--out", metavar="DIR",
                    help="keep DIR current while training: DIR/<algo>_curve.csv (a row per iteration) and "
                         "DIR/checkpoint.pt (every few seconds, at the end and on Ctrl-C)")
     p.add_argument("--resume", metavar="DIR", help="continue the run checkpointed in DIR (same settings)")
-    p.add_argument("--rollouts", type=_positive_int, help="sbrpg: perturbations M per iteration")
+    p.add_argument("--rollouts", type=_positive_int,
+                   help="sbrpg: perturbations M per iteration; zo: rollouts per iteration")
     p.add_argument("--horizon", type=_positive_int,
-                   help="sbrpg, ce, lspi: rollout length l, steps per trajectory (sbrpg: default from γ; ce, lspi: 20)")
-    p.add_argument("--radius", type=_positive_float, help="sbrpg: smoothing radius r (r₁ = r₂)")
+                   help="sbrpg, zo, ce, lspi: rollout length l, steps per trajectory (sbrpg: default from γ; "
+                        "zo: the same, 200 at γ = 1; ce, lspi: 20)")
+    p.add_argument("--radius", type=_positive_float,
+                   help="sbrpg: smoothing radius r (r₁ = r₂); zo: r of K ± rU, default 1e-3")
     p.add_argument("--estimator", choices=["one_point", "two_point"], help="sbrpg: default two_point")
     p.add_argument("--pullback", choices=["cholesky", "paper"], help="sbrpg: Σ pull-back, default cholesky")
     p.add_argument("--paper-settings", action="store_true",
                    help="sbrpg: the paper's algorithm (one-point, ½L⁻¹ĝ pull-back, fixed η = 0.01, no averaging)")
     p.add_argument("--budget", type=_positive_int,
-                   help="sbrpg, ce, lspi: hard cap on environment steps (default sbrpg, lspi: 1000000; ce: 100000)")
+                   help="sbrpg, zo, ce, lspi: hard cap on environment steps (default sbrpg, zo, lspi: 1000000; "
+                        "ce: 100000)")
     p.add_argument("--seeds", type=_positive_int, metavar="S",
                    help="sbrpg: S learners in one batch (seeds --seed, --seed + 1, ...), --budget each; "
                         "--json prints {\"runs\": [...], \"wall_s\"}")
