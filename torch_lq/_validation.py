@@ -18,17 +18,13 @@ This is a leaf module: it imports only the standard library, numpy and torch.
 Validators that still live elsewhere (their files were being edited when the others were migrated;
 each is to be migrated to the helper named after it):
 
-- ``trainers/sbrpg.py``: ``_check_int`` → :func:`check_int`; ``_check_number`` → :func:`check_number`
-  (``allow_zero=False`` is ``low_open=True``).
 - ``collectors/perturbed.py``: ``_positive_int`` → :func:`check_int`; ``_check_radius`` → :func:`check_number`
-  with ``low=0, low_open=True`` on each of r₁, r₂ (the pair logic stays there).
-- ``exact/truncated.py`` ``_check_horizon`` → :func:`check_int`; ``exact/operator.py`` ``as_gain`` →
-  :func:`real_tensor` with ``batch=True``; ``as_covariance`` → :func:`real_tensor`, :func:`check_symmetric`,
-  :func:`check_positive_definite` (with ``reason`` when τ > 0) or :func:`check_positive_semidefinite`.
-- ``envs/lq.py`` ``_check_crn`` → :func:`check_int` (its divisibility rule stays there); its dtype check
-  → :func:`check_float_dtype`; its ``seed`` → :func:`check_seed` (None keeps meaning "fresh seed" there).
-- ``modules/policy.py`` ``_as_real_tensor`` → :func:`real_tensor`; ``_checked_cholesky`` →
-  :func:`check_symmetric` and :func:`check_positive_definite`, then the factorisation.
+  with ``low=0, low_open=True`` on each of r₁, r₂ (the pair logic stays there); ``orthogonal`` → :func:`check_bool`.
+- ``trainers/population.py`` ``history_every`` → :func:`check_int`; ``system.py`` ``additive`` →
+  :func:`check_bool`; ``sweep/executors.py`` ``workers`` and ``sweep/runner.py`` ``threads`` → :func:`check_int`
+  (the sweep CLI catches only ValueError: a wrong kind would then need catching there too).
+- ``trainers/sbrpg.py``: ``_check_int``/``_check_number`` delegate here; their call sites may call
+  :func:`check_int`/:func:`check_number` directly (``allow_zero=False`` is ``low_open=True``).
 """
 from __future__ import annotations
 
