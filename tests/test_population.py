@@ -6,19 +6,46 @@ import pytest
 import torch
 
 from torch_lq.trainers.population import PopulationSBRPGTrainer, train_population
-from torch_lq.trainers.sbrpg import train_sbrpg
+from torch_lq.trainers.sbrpg import SBRPGTrainer, train_sbrpg
 
 
 def test_learners_behave_like_the_single_learner_trainer(paper_system):
     """Over 8 seeds at 2e5 steps, the median final error of the population's learners is within a factor
-    of 2 of the single-learner trainer's."""
+    of 2 of the single-learner trainer's with the same estimator (noise control variates: the population
+    does not implement the pathwise ones)."""
     seeds = list(range(8))
     population = train_population(paper_system, budget=200_000, seeds=seeds)
-    single = [train_sbrpg(paper_system, budget=200_000, seed=seed) for seed in seeds]
+    single = [train_sbrpg(paper_system, budget=200_000, seed=seed, control_variates="noise") for seed in seeds]
     med_pop = statistics.median(r.relative_error for r in population)
     med_single = statistics.median(r.relative_error for r in single)
     assert 0.5 < med_pop / med_single < 2, (med_pop, med_single)
     assert all(r.admissible and r.stopped is None for r in population)
+
+
+@pytest.mark.parametrize("which", ["paper", "random"])
+@pytest.mark.parametrize("control_variates", ["noise", "none"])
+def test_estimates_equal_sbrpg_loss_on_the_same_batch(which, control_variates, paper_system, random_system):
+    """The population's estimator on a batch of PerturbedRolloutCollector equals SBRPGLoss's on it."""
+    system = paper_system if which == "paper" else random_system
+    M = 100
+    single = SBRPGTrainer(system, budget=10 ** 7, seed=0, rollouts=M, control_variates=control_variates)
+    batch = single._next_batch()
+    want = single.loss(batch)
+    population = PopulationSBRPGTrainer(system, seeds=[0], budget=10 ** 7, rollouts=M,
+                                        control_variates=control_variates)
+    blocks = lambda v: v.reshape(4, M, *v.shape[1:])[None]                   # noqa: E731
+    sums = [blocks(batch[key].sum(dim)) for key, dim in (("discounted_cost", -1), ("discounted_state_moment", -3),
+                                                         ("discounted_noise_state", -3),
+                                                         ("discounted_noise_moment", -3))]
+    U, V = batch["perturbation", "K"][:M, 0][None], batch["perturbation", "L"][2 * M:3 * M, 0][None]
+    got = population.estimate(*sums, U, V)
+    direction = torch.linalg.solve(want["state_covariance"], want["grad_K"].mT).mT
+    tol = dict(rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(got.grad_Sigma[0], want["grad_Sigma"], **tol)
+    torch.testing.assert_close(got.curvature[0], want["control_curvature"], **tol)
+    torch.testing.assert_close(got.direction_K[0], direction, **tol)
+    torch.testing.assert_close(got.cost[0], want["cost_estimate"], **tol)
+    assert bool(got.finite[0])
 
 
 def test_a_diverging_learner_does_not_affect_the_others(paper_system):

@@ -22,7 +22,10 @@ frozen and its transitions are no longer counted.  ``env_steps`` is per learner 
 
 What differs from running :func:`~torch_lq.trainers.sbrpg.train_sbrpg` S times: the random
 numbers are drawn in another layout (so results agree statistically, not bit for bit), the
-``pathwise`` control variates are not available (refused), and the history holds row 0 and the
+``pathwise`` control variates (SBRPGTrainer's default for two_point since issue 15) are not
+implemented: the population uses the noise control variates instead (the earlier default; on the
+paper's system the medians over 8 seeds at 2e5 agree within 2×, on systems with dynamics noise the
+pathwise ones are several times better), and the history holds row 0 and the
 final row (plus every ``history_every``-th iteration), because an exact evaluation per iteration
 per learner would cost more than the training.  On CUDA (``device="cuda"``) every tensor and
 generator lives on the device; the hot loop (the l-step rollout) has no host synchronisation, the
@@ -41,7 +44,7 @@ import tqdm
 from torch_lq import exact
 from torch_lq._validation import check_seed
 from torch_lq.collectors.compiled import RolloutKernel
-from torch_lq.collectors.perturbed import crn_blocks, sphere_perturbations
+from torch_lq.collectors.perturbed import crn_blocks, orthogonal_perturbations, sphere_perturbations
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
 from torch_lq.system import LQSystem
 from torch_lq.trainers.common import TrainResult, initial_policy, judge_admissible, progress_row
@@ -117,7 +120,8 @@ class PopulationSBRPGTrainer:
         history_every: also record a history row every this many iterations (None: row 0 and the
             final row only).
         **settings: the other keyword arguments of :class:`~torch_lq.trainers.sbrpg.SBRPGTrainer`
-            (defaults :data:`~torch_lq.trainers.sbrpg.DEFAULTS`); ``control_variates="pathwise"`` is refused.
+            (defaults :data:`~torch_lq.trainers.sbrpg.DEFAULTS`, ``orthogonal`` included), except that
+            ``control_variates`` defaults to ``"noise"`` for two_point and ``"pathwise"`` is refused.
     """
 
     def __init__(self, system: LQSystem, *, budget: int = DEFAULT_BUDGET, seeds: Sequence[int], lr_K=None,
@@ -181,12 +185,9 @@ class PopulationSBRPGTrainer:
         unknown = sorted(set(settings) - set(DEFAULTS))
         if unknown:
             raise TypeError(f"PopulationSBRPGTrainer got unexpected keyword argument(s) {unknown}")
-        if settings.get("orthogonal", False):
-            raise ValueError("orthogonal=True is not available in the population trainer (independent directions "
-                             "only); use train_sbrpg for it")
-        # not SBRPGTrainer's defaults (pathwise control variates, orthogonal blocks), which are not implemented here
+        # SBRPGTrainer's default pathwise control variates are not implemented here: the noise ones instead
         noise = "noise" if settings.get("estimator", DEFAULTS["estimator"]) == "two_point" else "none"
-        settings = {"control_variates": noise, **settings, "orthogonal": False}
+        settings = {"control_variates": noise, **settings}
         cache, out = {}, []
         for values in zip(*(per[name] for name in PER_LEARNER)):
             key = repr(values)
@@ -239,14 +240,14 @@ class PopulationSBRPGTrainer:
         """(U [S, M, n, m], V [S, M, n, n]) on each learner's spheres (zeros outside ``mask``)."""
         n, m, M = self.K.shape[-2], self.K.shape[-1], self.M
         opts = dict(dtype=self.dtype, device=self.device)
+        draw = orthogonal_perturbations if self.settings["orthogonal"] else sphere_perturbations
         U, V = [], []
         for s, (on, gen) in enumerate(zip(mask, self._generators)):
             if not on:
                 U.append(torch.zeros(M, n, m, **opts)), V.append(torch.zeros(M, n, n, **opts))
                 continue
-            U.append(sphere_perturbations(M, (n, m), float(self.radius_K[s]), generator=gen[1], **opts))
-            V.append(sphere_perturbations(M, (n, n), float(self.radius_L[s]), generator=gen[1],
-                                          lower_triangular=True, **opts))
+            U.append(draw(M, (n, m), float(self.radius_K[s]), generator=gen[1], **opts))
+            V.append(draw(M, (n, n), float(self.radius_L[s]), generator=gen[1], lower_triangular=True, **opts))
         return torch.stack(U), torch.stack(V)
 
     # ------------------------------------------------------------------ the estimator
@@ -260,6 +261,13 @@ class PopulationSBRPGTrainer:
         dL = torch.stack([zL, zL, V, -V] if two else [zL, V], 1)
         x0, eps, noise = self._noise(active, self.M, 1 if two else 2, 0)
         f, S_i, W, E = self.kernel(x0, eps, noise, self.K[:, None, None] + dK, self.L[:, None, None] + dL)
+        return self.estimate(f, S_i, W, E, U, V)
+
+    def estimate(self, f, S_i, W, E, U, V) -> _Estimates:
+        """The estimates from one batch's rollout sums f̂ [S, blocks, M], S_i, W, E [S, blocks, M, ·, ·]
+        and perturbations U [S, M, n, m], V [S, M, n, n] (SBRPGLoss's formulas, per learner)."""
+        n, m = self.K.shape[-2], self.K.shape[-1]
+        two = self.blocks == 4
         d_K, d_L = n * m, n * (n + 1) // 2
         finite = torch.isfinite(f).all(-1).all(-1) & torch.isfinite(S_i).flatten(1).all(-1)
         f = torch.where(finite[:, None, None], f, 0.0)
