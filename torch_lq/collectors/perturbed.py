@@ -138,13 +138,10 @@ def orthogonal_perturbations(count: int, shape: Sequence[int], radius: float, *,
         dim = math.prod(shape)
 
     def frames(k: int) -> torch.Tensor:
-        blocks = []
-        while k > 0:
-            size = min(dim, k)
-            Q, R = torch.linalg.qr(torch.randn(dim, size, generator=generator, dtype=dtype, device=device))
-            blocks.append((Q * torch.sgn(R.diagonal()).view(1, -1)).mT)
-            k -= size
-        return torch.cat(blocks) if blocks else torch.empty(0, dim, dtype=dtype, device=device)
+        """k rows: ⌈k/dim⌉ Haar-random orthogonal dim×dim matrices (one batched QR), stacked, cut to k."""
+        Q, R = torch.linalg.qr(torch.randn(-(-k // dim), dim, dim, generator=generator, dtype=dtype, device=device))
+        Q = Q * torch.sgn(R.diagonal(dim1=-2, dim2=-1)).unsqueeze(-2)
+        return Q.mT.reshape(-1, dim)[:k]
 
     flat = torch.empty(count, dim, dtype=dtype, device=device)
     flat[0::2], flat[1::2] = frames((count + 1) // 2), frames(count // 2)

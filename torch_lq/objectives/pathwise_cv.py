@@ -120,12 +120,12 @@ class PathwiseControlVariate(nn.Module):
         return torch.cat([(delta @ F0.mT).flatten(1), (delta @ F1.mT).flatten(1), delta[:, self.rows, self.cols]], 1)
 
     def _prediction(self, beta: torch.Tensor, F0: torch.Tensor, F1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(Y⁰, Ȳ) for coefficients β: Y⁰ = β₀F⁰, Ȳ = β₁F¹ + C (lower triangle for L-pairs)."""
+        """(Y⁰, Ȳ) [..., N, n, k] for coefficients β [..., q]: Y⁰ = β₀F⁰, Ȳ = β₁F¹ + C (lower triangle for L-pairs)."""
         n, q0, q1 = self.n, self.n * self.p0, self.n * (self.p0 + self.p1)
-        C = beta.new_zeros(n, self.k)
-        C[self.rows, self.cols] = beta[q1:]
-        Y0 = beta[:q0].view(n, self.p0) @ F0
-        Y1 = beta[q0:q1].view(n, self.p1) @ F1 + C
+        C = beta.new_zeros(*beta.shape[:-1], n, self.k)
+        C[..., self.rows, self.cols] = beta[..., q1:]
+        Y0 = torch.einsum("...np,ipk->...ink", beta[..., :q0].unflatten(-1, (n, self.p0)), F0)
+        Y1 = torch.einsum("...np,ipk->...ink", beta[..., q0:q1].unflatten(-1, (n, self.p1)), F1) + C.unsqueeze(-3)
         return (Y0.tril(), Y1.tril()) if self.lower else (Y0, Y1)
 
     @torch.no_grad()
@@ -140,30 +140,33 @@ class PathwiseControlVariate(nn.Module):
             F1: other features [N, p1, k] (from rollouts that share ω_i but not δ_i).
             dim: the dimension d of the perturbed parameter.
 
-        Updates the running normal equations with this batch (after using them).
+        The even pairs use the coefficients fitted on the odd ones (plus the running normal equations) and
+        vice versa, for every λ at once (one batched solve).  Updates the running normal equations with this
+        batch after using them.
         """
+        N = len(h)
         sq_norm = (delta * delta).sum((-2, -1))
         plain = dim * ((h / sq_norm).view(-1, 1, 1) * delta).mean(0)
-        best, best_ratio = plain, torch.ones((), dtype=h.dtype, device=h.device)
-        total = (h * h).sum().clamp_min(torch.finfo(h.dtype).tiny)
+        one = torch.ones((), dtype=h.dtype, device=h.device)
         z = self._features(delta, F0, F1)
-        folds = (torch.arange(0, len(h), 2, device=h.device), torch.arange(1, len(h), 2, device=h.device))
-        if len(folds[1]) == 0:
-            return best, best_ratio
-        eye = torch.eye(z.shape[1], dtype=z.dtype, device=z.device)
-        for j, lam in enumerate(self.forget):
-            residual, added = torch.empty_like(h), torch.empty_like(delta)
-            for fit, apply in (folds, folds[::-1]):
-                gram = lam * self.gram[j] + z[fit].mT @ z[fit]
-                ridge = self.ridge * gram.diagonal().mean().clamp_min(torch.finfo(h.dtype).tiny)
-                beta = torch.linalg.solve(gram + ridge * eye, lam * self.moment[j] + z[fit].mT @ h[fit])
-                Y0, Y1 = self._prediction(beta, F0[apply], F1[apply])
-                residual[apply] = h[apply] - (delta[apply] * (Y0 + Y1)).sum((-2, -1))
-                added[apply] = Y1
-            ratio = (residual * residual).sum() / total
-            if ratio < best_ratio:
-                best = added.mean(0) + dim * ((residual / sq_norm).view(-1, 1, 1) * delta).mean(0)
-                best_ratio = ratio
-        self.gram.mul_(torch.tensor(self.forget, dtype=z.dtype, device=z.device).view(-1, 1, 1)).add_(z.mT @ z)
-        self.moment.mul_(torch.tensor(self.forget, dtype=z.dtype, device=z.device).view(-1, 1)).add_(z.mT @ h)
-        return best, best_ratio
+        lam = torch.tensor(self.forget, dtype=z.dtype, device=z.device)
+        if N >= 2:
+            odd, even = z[1::2], z[0::2]
+            gram = torch.stack([odd.mT @ odd, even.mT @ even])                     # fitted on, for even / odd
+            moment = torch.stack([odd.mT @ h[1::2], even.mT @ h[0::2]])
+            G = lam.view(-1, 1, 1, 1) * self.gram.unsqueeze(1) + gram              # [λ, 2, p, p]
+            b = lam.view(-1, 1, 1) * self.moment.unsqueeze(1) + moment             # [λ, 2, p]
+            ridge = self.ridge * G.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(torch.finfo(h.dtype).tiny)
+            eye = torch.eye(z.shape[1], dtype=z.dtype, device=z.device)
+            beta = torch.linalg.solve(G + ridge[..., None, None] * eye, b)
+            Y0, Y1 = self._prediction(beta, F0, F1)                                # [λ, 2, N, n, k]
+            parity, index = torch.arange(N, device=h.device) % 2, torch.arange(N, device=h.device)
+            Y0, Y1 = Y0[:, parity, index], Y1[:, parity, index]                    # [λ, N, n, k]
+            residual = h - (delta * (Y0 + Y1)).sum((-2, -1))                         # [λ, N]
+            ratio = (residual * residual).sum(-1) / (h * h).sum().clamp_min(torch.finfo(h.dtype).tiny)
+            j = int(ratio.argmin())
+        self.gram.mul_(lam.view(-1, 1, 1)).add_(z.mT @ z)
+        self.moment.mul_(lam.view(-1, 1)).add_(z.mT @ h)
+        if N < 2 or not ratio[j] < 1:
+            return plain, one
+        return Y1[j].mean(0) + dim * ((residual[j] / sq_norm).view(-1, 1, 1) * delta).mean(0), ratio[j]
