@@ -12,7 +12,8 @@ in the same process, ``torch.set_num_threads(--threads)`` (default 1):
 - ``kernel``: element-steps/s (batch × l / s, best of ``--repeats``, taking turns) at ``--batch``
   (default 65536), float32, of (a) just drawing the normals a rollout needs (the RNG floor), (b)
   drawing them and running :class:`~torch_lq.collectors.compiled.RolloutKernel` eagerly, (c) the same
-  compiled (its compile time printed apart).  Target: (c) ≥ 0.9 × (a).
+  compiled, (d) :meth:`RolloutKernel.columns` compiled (batch-last layout, the draws in place; compile
+  times printed apart).  Target: (d) ≥ 0.9 × (a).
 
 ``--device cuda`` runs both on the GPU (benchmarks/gpu_check.sh).  On a shared machine the
 timings are noisy: the functions take turns so that load falls on all alike.
@@ -106,11 +107,20 @@ def kernel_section(args, system: LQSystem, device: torch.device) -> None:
     def run(kernel):
         return lambda: kernel(*draw(), K, L)
 
+    def columns():                                     # the batch-last layout: draws land where they are used
+        Z = torch.randn(width, B, generator=generator, **opts)
+        compiled.columns(eager.initial_factor @ Z[:m], Z[m:m + l * n].view(l, n, B), Z[m + l * n:].view(l, d, B),
+                         K, L)
+
     start = time.perf_counter()
     run(compiled)()
     _sync(device)
     compile_s = time.perf_counter() - start
-    fns = {"rng": rng, "eager": run(eager), "compiled": run(compiled)}
+    start = time.perf_counter()
+    columns()
+    _sync(device)
+    compile_columns_s = time.perf_counter() - start
+    fns = {"rng": rng, "eager": run(eager), "compiled": run(compiled), "columns": columns}
     for fn in fns.values():
         fn()
     best = {name: math.inf for name in fns}
@@ -124,12 +134,13 @@ def kernel_section(args, system: LQSystem, device: torch.device) -> None:
     rate = {name: B * l / t for name, t in best.items()}
     print(f"\nrollout kernel, paper system, batch {B}, l = {l}, float32, device {device}, "
           f"torch.set_num_threads({args.threads}), best of {args.repeats}; compile: {compile_s:.1f} s "
-          f"(backend {compiled.backend})\n")
-    print("| RNG floor (el.-steps/s) | eager kernel + draws | compiled kernel + draws | compiled / RNG floor "
-          "| eager / RNG floor | target |")
-    print("|---|---|---|---|---|---|")
-    print(f"| {rate['rng']:.3g} | {rate['eager']:.3g} | {rate['compiled']:.3g} | "
-          f"{rate['compiled'] / rate['rng']:.2f} | {rate['eager'] / rate['rng']:.2f} | ≥ 0.9 |")
+          f"[B, ·] layout, {compile_columns_s:.1f} s columns (backend {compiled.backend})\n")
+    print("| RNG floor (el.-steps/s) | eager kernel + draws | compiled [B, ·] + draws | compiled columns + draws "
+          "| columns / RNG floor | compiled [B, ·] / RNG floor | eager / RNG floor | target |")
+    print("|---|---|---|---|---|---|---|---|")
+    print(f"| {rate['rng']:.3g} | {rate['eager']:.3g} | {rate['compiled']:.3g} | {rate['columns']:.3g} | "
+          f"{rate['columns'] / rate['rng']:.2f} | {rate['compiled'] / rate['rng']:.2f} | "
+          f"{rate['eager'] / rate['rng']:.2f} | ≥ 0.9 |")
 
 
 def main() -> None:

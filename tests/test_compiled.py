@@ -144,3 +144,37 @@ def test_compiled_cuda_kernel_equals_cpu_eager(paper_system):
     for g, w in zip(got, want):
         assert g.device.type == "cuda"
         torch.testing.assert_close(g.cpu(), w, rtol=1e-12, atol=1e-12 * float(w.abs().max()))
+
+
+@pytest.mark.parametrize("which", ["paper", "random"])
+@pytest.mark.parametrize("shared", [False, True])
+def test_columns_layout_equals_the_batch_layout(which, shared, paper_system, random_system):
+    """RolloutKernel.columns (batch-last, unrolled over entries) = __call__ on the same draws, per-rollout
+    or shared K and L."""
+    system = paper_system if which == "paper" else random_system
+    kernel = RolloutKernel(system, horizon=4, gamma=0.7, tau=0.1, compile=False)
+    g = torch.Generator().manual_seed(0)
+    n, m, d, B = system.action_dim, system.state_dim, kernel.noise_dim, 9
+    x0 = torch.randn(B, m, generator=g, dtype=torch.float64)
+    eps, w = (torch.randn(4, B, k, generator=g, dtype=torch.float64) for k in (n, d))
+    K, L = _policies(B, n, m)
+    K, L = (K[0], L[0]) if shared else (K, L)
+    want = kernel(x0, eps, w, K, L)
+    got = kernel.columns(x0.mT, eps.transpose(1, 2), w.transpose(1, 2), *(v if shared else v.permute(1, 2, 0)
+                                                                            for v in (K, L)))
+    for a, b in zip((got[0], *(v.permute(2, 0, 1) for v in got[1:])), want):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+
+
+@pytest.mark.slow
+def test_compiled_columns_equal_eager(paper_system):
+    """The compiled batch-last kernel (the benchmark's fast path) = the eager batch kernel (about 40 s
+    of compilation here, hence slow)."""
+    system, B, l = paper_system, 256, 12
+    K, L = _policies(B, system.action_dim, system.state_dim)
+    x0, eps, w = _draws(LQEnv(system, batch_size=(B,), seed=4), l)
+    want = RolloutKernel(system, horizon=l, gamma=system.gamma, tau=system.tau, compile=False)(x0, eps, w, K, L)
+    kernel = RolloutKernel(system, horizon=l, gamma=system.gamma, tau=system.tau, compile=True)
+    got = kernel.columns(x0.mT, eps.transpose(1, 2), w.transpose(1, 2), K.permute(1, 2, 0), L.permute(1, 2, 0))
+    for a, b in zip((got[0], *(v.permute(2, 0, 1) for v in got[1:])), want):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))

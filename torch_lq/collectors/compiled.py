@@ -38,7 +38,7 @@ import torch
 from torch_lq import _validation as V
 from torch_lq.envs import LQEnv
 
-__all__ = ["RolloutKernel", "rollout_sums", "rollout_sums_fused"]
+__all__ = ["RolloutKernel", "rollout_sums", "rollout_sums_fused", "columns_function"]
 
 
 def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
@@ -119,6 +119,58 @@ def rollout_sums_fused(x0: torch.Tensor, action_noise: torch.Tensor, noise: torc
             W.expand(*batch, n, m).nan_to_num(nan=inf), E.expand(*batch, n, n).clone())
 
 
+def columns_function(dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, discount: torch.Tensor, tau: float):
+    """:func:`rollout_sums` in the batch-last layout, unrolled over the matrix entries, with the system's
+    matrices as constants (zero entries dropped): every operation is elementwise over the batch, which
+    the compiler fuses into one vectorised loop.  The graph has about l·(m + n)²(1 + p + q) operations,
+    so this suits small systems (the paper's: m = 1, n = 3).
+
+    Returns ``f(x0 [m, *b], ε [l, n, *b], noise [l, d, *b], K [n, m, *b] or [n, m], L [n, n, ...],
+    log_norm [*b] or []) -> (f̂ [*b], S [m, m, *b], W [n, m, *b], E [n, n, *b])``.
+    """
+    m, n = Q.shape[0], R.shape[0]
+    pq = dynamics.shape[-1] // m - 1
+    G, Qc, Rc, disc = dynamics.tolist(), Q.tolist(), R.tolist(), discount.tolist()
+
+    def dot(coefs, values):
+        terms = [c * v for c, v in zip(coefs, values) if c != 0.0]
+        return sum(terms[1:], terms[0]) if terms else 0.0 * values[0]
+
+    def run(x0, eps, noise, K, L, log_norm):
+        x = [x0[j] for j in range(m)]
+        cost = None
+        S = [[None] * m for _ in range(m)]
+        W = [[None] * m for _ in range(n)]
+        E = [[None] * n for _ in range(n)]
+
+        def acc(old, new):
+            return new if old is None else old + new
+        for t, g in enumerate(disc):
+            e = [eps[t, i] for i in range(n)]
+            w = [noise[t, i] for i in range(noise.shape[1])]
+            u = [sum((L[i, j] * e[j] for j in range(1, i + 1)), L[i, 0] * e[0]) - sum(
+                (K[i, j] * x[j] for j in range(1, m)), K[i, 0] * x[0]) for i in range(n)]
+            stage = sum(x[a] * dot(Qc[a], x) for a in range(m)) + sum(u[a] * dot(Rc[a], u) for a in range(n)) \
+                + tau * (-0.5 * sum(ei * ei for ei in e) - log_norm)
+            cost = acc(cost, g * stage)
+            for a in range(m):
+                for b in range(m):
+                    S[a][b] = acc(S[a][b], g * x[a] * x[b])
+            for a in range(n):
+                for b in range(m):
+                    W[a][b] = acc(W[a][b], g * e[a] * x[b])
+                for b in range(n):
+                    E[a][b] = acc(E[a][b], g * (e[a] * e[b] - (1.0 if a == b else 0.0)))
+            inputs = x + u + w[pq:]
+            x = [dot([G[r][j] for r in range(len(inputs))], inputs)
+                 + sum((w[c - 1] * dot([G[r][c * m + j] for r in range(len(inputs))], inputs) for c in range(1, 1 + pq)),
+                       0.0 * x[0]) for j in range(m)]
+        inf = math.inf
+        grid = lambda rows: torch.stack([torch.stack(r) for r in rows])       # noqa: E731
+        return (cost.nan_to_num(nan=inf), grid(S).nan_to_num(nan=inf), grid(W).nan_to_num(nan=inf), grid(E))
+    return run
+
+
 class RolloutKernel:
     """:func:`rollout_sums` for one system, horizon, discount and temperature, compiled when possible.
 
@@ -168,6 +220,8 @@ class RolloutKernel:
         self.compile_error: str | None = None
         self.compile_seconds: float | None = None
         self._compiled = None if compile is False else torch.compile(rollout_sums_fused, fullgraph=True)
+        self._columns = columns_function(self.dynamics, self.Q, self.R, self.discount, self.tau)
+        self._columns_compiled = None if compile is False else torch.compile(self._columns, fullgraph=True)
 
     @property
     def noise_dim(self) -> int:
@@ -199,3 +253,27 @@ class RolloutKernel:
         if first:
             self.compile_seconds = time.perf_counter() - start
         return out
+
+    def columns(self, x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
+                L: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """(f̂, S, W, E) in the batch-last layout (:func:`columns_function`): x0 [m, *b], ε [l, n, *b],
+        noise [l, d, *b], K [n, m] or [n, m, *b], L [n, n] or [n, n, *b]; f̂ [*b], S [m, m, *b], W [n, m, *b],
+        E [n, n, *b].  For small systems with large batches (one vectorised loop when compiled);
+        compiled under the same rule as :meth:`__call__` (eager when compile=False or when it fails)."""
+        if action_noise.shape[0] != self.horizon or noise.shape[0] != self.horizon:
+            raise ValueError(f"action_noise and noise must have horizon={self.horizon} as dim 0, got "
+                             f"{tuple(action_noise.shape)} and {tuple(noise.shape)}")
+        diag = torch.stack([L[i, i] for i in range(L.shape[0])])
+        log_norm = diag.abs().log().sum(0) + 0.5 * L.shape[0] * math.log(2 * math.pi)
+        args = (x0, action_noise, noise, K, L, log_norm)
+        if self._columns_compiled is not None:
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    return self._columns_compiled(*args)
+            except Exception as err:         # noqa: BLE001 -- as in __call__
+                if self.mode is True:
+                    raise
+                self._columns_compiled = None
+                self.compile_error = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+        return self._columns(*args)
