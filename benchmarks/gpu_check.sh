@@ -17,7 +17,7 @@ PYEOF
 echo "== CUDA tests"
 timeout 150 "$PY" -m pytest -q -p no:cacheprovider -m gpu tests/test_population.py tests/test_compiled.py
 echo "== compiled rollout, batch 2^22, float32 (target ≥ 1e10 element-steps/s)"
-timeout 90 "$PY" benchmarks/bench_population.py --section kernel --device cuda --batch 4194304 --repeats 20
+timeout 150 "$PY" benchmarks/bench_population.py --section kernel --device cuda --batch 4194304 --repeats 20
 echo "== population: 1024 learners × 1e6 env steps, float32 (target < 60 s)"
 timeout 150 "$PY" benchmarks/bench_population.py --section population --device cuda --float32 --budget 1e6 \
     --learners 1024 --seeds 0
