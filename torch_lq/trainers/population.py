@@ -157,7 +157,8 @@ class PopulationSBRPGTrainer:
         self.kernel = RolloutKernel(sim, horizon=self.l, gamma=system.gamma, tau=system.tau, compile=compile)
         opts = dict(dtype=self.dtype, device=self.device)
         self.lr_K, self.lr_Sigma = (torch.tensor(per[k], **opts) for k in ("lr_K", "lr_Sigma"))
-        radii = torch.tensor([r[1]["radius"] for r in resolved[1]], **opts)          # [S, 2]
+        self._radii = [tuple(r[1]["radius"]) for r in resolved[1]]                 # host copies: no sync per draw
+        radii = torch.tensor(self._radii, **opts)                                   # [S, 2]
         self.radius_K, self.radius_L = radii[:, 0], radii[:, 1]
         policy = initial_policy(system, K0, Sigma0)
         self.K = policy.K.detach().to(**opts).expand(S, -1, -1).clone()
@@ -246,8 +247,8 @@ class PopulationSBRPGTrainer:
             if not on:
                 U.append(torch.zeros(M, n, m, **opts)), V.append(torch.zeros(M, n, n, **opts))
                 continue
-            U.append(draw(M, (n, m), float(self.radius_K[s]), generator=gen[1], **opts))
-            V.append(draw(M, (n, n), float(self.radius_L[s]), generator=gen[1], lower_triangular=True, **opts))
+            U.append(draw(M, (n, m), self._radii[s][0], generator=gen[1], **opts))
+            V.append(draw(M, (n, n), self._radii[s][1], generator=gen[1], lower_triangular=True, **opts))
         return torch.stack(U), torch.stack(V)
 
     # ------------------------------------------------------------------ the estimator
