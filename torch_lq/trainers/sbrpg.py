@@ -22,8 +22,9 @@ the exact cost; never to choose a step):
 - **Variance reduction**: antithetic pairs on common random numbers (``two_point``) in orthogonal
   blocks of directions (``orthogonal``, default; :func:`~torch_lq.collectors.perturbed.orthogonal_perturbations`)
   with the loss's pathwise control variates (``control_variates="pathwise"``, the default for
-  ``two_point``; :mod:`torch_lq.objectives.pathwise_cv`).  Issue 15's measurements (median of
-  seeds, 10⁷ steps): on the random 16×8 system 2.3e-2 → 2.0e-3, on 8×4 7e-4 → 2.6e-4 (the
+  ``two_point``; :mod:`torch_lq.objectives.pathwise_cv`).  Issue 15's measurements (seeded random
+  systems, median of seeds 0–4, 10⁷ steps): 16×8 2.4e-3 (the earlier defaults: 2.3e-2, seed 0), 8×4
+  2.1e-4 (7e-4), 4×2 8.8e-6 (6e-5) (the
   transient is several times shorter: the orthogonal blocks remove most of the direction-sampling
   noise while the gradient is large, the control variates most of the dynamics noise near the optimum).
   ``control_variates="noise"`` and ``orthogonal=False`` are the earlier defaults.
