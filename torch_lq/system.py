@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import secrets
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -18,6 +16,7 @@ import tomli_w
 import torch
 
 from torch_lq import _validation as V
+from torch_lq._io import atomic_open
 from torch_lq.linalg import operator_radius
 
 __all__ = ["LQSystem"]
@@ -38,20 +37,6 @@ def _noise_stack(name: str, value: Any, mat_shape: tuple[int, int], dims: tuple[
         raise V.InvalidValueError(f"{name} must be a list of matrices of shape ({', '.join(dims)}) = "
                                   f"({dims[0]}, {mat_shape[0]}, {mat_shape[1]}), got {tuple(tensor.shape)}")
     return tensor
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path`` (os.replace),
-    so a reader never sees a half-written file and a failed write leaves the old file intact."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        with open(tmp, "x", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _check_discount(gamma: Any, tau: Any, W: torch.Tensor | None) -> tuple[float, float]:
@@ -359,7 +344,8 @@ class LQSystem:
         if suffix not in (".json", ".toml"):
             raise V.InvalidValueError(f"system file {str(path)!r} must end in .json or .toml")
         data = self.to_dict()
-        _write_atomic(path, json.dumps(data, indent=1) if suffix == ".json" else tomli_w.dumps(data))
+        with atomic_open(path, "w", encoding="utf-8") as fh:
+            fh.write(json.dumps(data, indent=1) if suffix == ".json" else tomli_w.dumps(data))
 
     def __repr__(self) -> str:
         return (f"LQSystem(state_dim={self.state_dim}, action_dim={self.action_dim}, "

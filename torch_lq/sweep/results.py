@@ -19,11 +19,11 @@ import io
 import math
 import os
 import signal
-import tempfile
 import threading
 from pathlib import Path
 from typing import Iterator
 
+from torch_lq._io import atomic_open
 from torch_lq.sweep.grid import KEY_COLUMNS, Cell
 
 __all__ = ["RESULT_COLUMNS", "ResultsFile", "read_results", "atomic_write_text"]
@@ -113,24 +113,10 @@ def read_results(path: str | Path) -> list[dict[str, str]]:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    """Replace ``path`` by a file holding ``text``: temp file in the same directory, fsync, ``os.replace``."""
-    with _signals_held():
-        fd, temp = tempfile.mkstemp(dir=path.parent, prefix=_TEMP_PREFIX, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", newline="") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(temp, path)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(temp)
-            raise
-        directory = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(directory)
-        finally:
-            os.close(directory)
+    """Replace ``path`` by a file holding ``text`` atomically (:func:`torch_lq._io.atomic_open`),
+    with SIGINT and SIGTERM held until it is in place."""
+    with _signals_held(), atomic_open(path, "w", newline="", prefix=_TEMP_PREFIX) as fh:
+        fh.write(text)
 
 
 @contextlib.contextmanager

@@ -30,6 +30,7 @@ from typing import Callable
 
 import torch
 
+from torch_lq._io import atomic_open
 from torch_lq.trainers.common import HISTORY_COLUMNS, compare_settings
 
 __all__ = ["Recorder", "TrainingInterrupted", "interrupt_handlers", "CHECKPOINT_INTERVAL_S", "CHECKPOINT_NAME"]
@@ -110,31 +111,15 @@ class Recorder:
         if self.out is None or self._state_fn is None:
             return
         data = dict(format=_FORMAT, settings=self.settings, history=self.history, state=self._state_fn())
-        with _atomic(self.checkpoint_path, "wb") as fh:
+        with atomic_open(self.checkpoint_path, "wb") as fh:
             torch.save(data, fh)
         self._last_save = time.monotonic()
 
     def _rewrite_csv(self) -> None:
-        with _atomic(self.curve_path, "w", newline="") as fh:
+        with atomic_open(self.curve_path, "w", newline="") as fh:
             writer = _writer(fh)
             writer.writeheader()
             writer.writerows(_csv_row(row) for row in self.history)
-
-
-@contextlib.contextmanager
-def _atomic(path: Path, mode: str, **kwargs):
-    """Write ``path`` whole or not at all: a temp file beside it, fsync, then ``os.replace``."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, mode, **kwargs) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
 
 
 def load_checkpoint(path: Path) -> dict:
