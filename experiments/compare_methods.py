@@ -29,7 +29,7 @@ Outputs in ``--out`` (default ``results/compare``): ``<system>.png`` (relative e
 (f − f*)/|f*| against environment steps, medians and inter-quartile bands over seeds, log axes),
 ``compare.csv`` (system, method, seed, budget, env_steps, rel_error, status, wall_s: one row per
 cell or agent evaluation), ``compare.md`` (medians with quartiles, failures counted and listed
-with their errors, wall times).  A cell that fails (e.g. ``IdentificationError``) or returns an
+with their errors, wall times), ``compare_medians.md`` (medians only, the README's table).  A cell that fails (e.g. ``IdentificationError``) or returns an
 inadmissible policy is a row with its status and an infinite error, never dropped.  A budget that
 an algorithm refuses up front (SB-RPG: below one batch) is left out and said so in the table.
 
@@ -352,13 +352,35 @@ def write_table(path: Path, rows: list[dict], refused: dict, args: Args, timing:
             f"{args.seeds} seeds at each environment-step budget (CE, LSPI, SB-RPG: one sweep cell per budget "
             "and seed; PPO, REINFORCE: the last evaluation of one run within the budget). 'fail' is a run "
             "that raised a named error or returned an inadmissible policy, counted as an infinite error; "
-            "'n/a': the budget is refused up front; '—': not run. 'worker s': seconds inside the workers "
+            "'n/a': the budget is refused up front (below one batch); '—': not run (over the --caps budget, for time; agents: beyond their run). 'worker s': seconds inside the workers "
             "(cells summed), on a shared, contended CPU.\n\n" + "\n".join(lines) + "\n\n"
             "Failures:\n\n" + ("\n".join(failure_lines) or "- none") + "\n\n"
             "Budgets refused up front:\n\n" + ("\n".join(refused_lines) or "- none") + "\n\n"
             "Wall time of this invocation (a resumed run counts only what it ran): "
             + ", ".join(f"{k} {v:.0f} s" for k, v in timing.items()) + "\n")
     path.write_text(text)
+
+
+def write_medians(path: Path, rows: list[dict], refused: dict, args: Args) -> None:
+    """The README's short table: medians only, failures as 'k/n failed', references in one column."""
+    budgets = args.budgets
+    lines = ["| system | method | " + " | ".join(f"{b:.0e}" for b in budgets) + " |",
+             "|---|---|" + "---:|" * len(budgets)]
+    for name in args.systems:
+        mine = [r for r in rows if r["system"] == name]
+        for method in args.methods:
+            cells = []
+            for b in budgets:
+                values = at_budget(mine, method, b, args.seeds)
+                failed = sum(not math.isfinite(v) for v in values)
+                median = _quartiles(values)[1] if values else math.nan
+                text = "—" if not values else (f"{median:.1e}" if math.isfinite(median) else "fail")
+                text = "n/a" if (name, method, b) in refused else text
+                cells.append(text + (f" ({failed}/{len(values)} failed)" if failed else ""))
+            lines.append(f"| {name} | {method} | " + " | ".join(cells) + " |")
+        refs = ", ".join(f"{ref} {r['rel_error']:.0e}" for ref in REFERENCES for r in mine if r["method"] == ref)
+        lines.append(f"| {name} | exact model, 0 steps: {refs} |" + " |" * len(budgets))
+    path.write_text("\n".join(lines) + "\n")
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
@@ -412,6 +434,7 @@ def write_outputs(out: Path, args: Args, labels: dict, refused: dict, timing: di
     rows = cell_rows(out / "sweep" / "results.csv", labels) + agent_rows(args, out / "agents")
     write_csv(out / "compare.csv", rows)
     write_table(out / "compare.md", rows, refused, args, timing)
+    write_medians(out / "compare_medians.md", rows, refused, args)
     for name in args.systems:
         plot(out / f"{name}.png", name, [r for r in rows if r["system"] == name], args)
     return rows
