@@ -33,11 +33,30 @@ def test_sbrpg_paper_settings_lr_50_budget_200000_is_not_a_silent_divergence(cap
     assert len(err) == 1 and "stopped early" in err[0]
 
 
-def test_sbrpg_budget_240_rollouts_1_horizon_1_exits_3_with_its_json(capsys):
+def test_sbrpg_budget_240_rollouts_1_horizon_1_reports_what_the_exact_judgement_says(capsys):
+    """The issue's case (it used to return a policy of infinite cost with exit 0): whatever the run
+    returns, the exit status and the JSON agree with the exact judgement made after it."""
     status, out, err = run(capsys, "train", "paper", "--algo", "sbrpg", "--budget", "240", "--rollouts", "1",
                            "--horizon", "1", "--json")
     result = json.loads(out)
+    if result["admissible"]:
+        assert status == 0 and result["cost"] is not None and result["relative_error"] is not None
+    else:
+        assert status == 3 and result["cost"] is None
+        assert len(err) == 1 and "the returned policy is not mean-square stabilising" in err[0]
+
+
+def test_sbrpg_horizon_1_on_an_open_loop_unstable_system_exits_3_with_its_json(capsys, tmp_path):
+    """l = 1 sees only uᵀRu, whose gradient drives K to 0, which does not stabilise A = 1.5: the
+    rollouts cannot tell, the exact judgement after the run does (exit 3, JSON still printed)."""
+    system, init = tmp_path / "unstable.json", tmp_path / "init.json"
+    system.write_text(json.dumps({"A": [[1.5]], "B": [[1.0]], "Q": [[1.0]], "R": [[1.0]], "gamma": 0.9, "tau": 0.1}))
+    init.write_text(json.dumps({"K": [[1.0]], "Sigma": [[0.5]]}))
+    status, out, err = run(capsys, "train", str(system), "--algo", "sbrpg", "--init", str(init), "--horizon", "1",
+                           "--rollouts", "10", "--budget", "20000", "--json")
+    result = json.loads(out)
     assert status == 3 and result["admissible"] is False and result["cost"] is None
+    assert abs(result["K"][0][0]) < 0.5                                   # γ(1.5 − K)² ≥ 1 for |K| < 0.45
     assert len(err) == 1 and err[0].startswith("python -m torch_lq train: the returned policy is not mean-square "
                                                "stabilising")
 

@@ -87,11 +87,22 @@ def test_paper_settings_lr_50_budget_200000_is_not_silent(paper_system):
     assert result.history[-1]["lr_K"] == 0.0 and result.iterations == len(result.history) - 1
 
 
-def test_budget_240_rollouts_1_horizon_1_reports_inadmissible(paper_system):
-    """l = 1 cannot see the dynamics: the run cannot know, the exact judgement after it does."""
+def test_budget_240_rollouts_1_horizon_1_result_agrees_with_the_exact_judgement(paper_system):
+    """The issue's case: the returned policy's ``admissible`` is the exact judgement, and its cost is
+    finite exactly when it is admissible."""
     result = train_sbrpg(paper_system, budget=240, rollouts=1, horizon=1)
+    assert result.admissible == judge_admissible(paper_system, result.K, result.Sigma)
+    assert (result.cost == float("inf")) == (not result.admissible)
+
+
+def test_horizon_1_on_an_open_loop_unstable_system_reports_inadmissible():
+    """l = 1 cannot see the dynamics (its K-gradient drives K to 0, and A = 1.5 needs K > 0.45): the
+    run cannot know, the exact judgement after it does."""
+    system = LQSystem.from_dict({"A": [[1.5]], "B": [[1.0]], "Q": [[1.0]], "R": [[1.0]], "gamma": 0.9, "tau": 0.1})
+    result = train_sbrpg(system, budget=20_000, rollouts=10, horizon=1, K0=torch.ones(1, 1, dtype=torch.float64),
+                         Sigma0=0.5 * torch.ones(1, 1, dtype=torch.float64))
     assert result.admissible is False and result.cost == float("inf")
-    assert not judge_admissible(paper_system, result.K, result.Sigma)
+    assert not judge_admissible(system, result.K, result.Sigma)
 
 
 def test_budget_below_one_batch_is_refused(paper_system):
