@@ -9,7 +9,7 @@ import torch
 from torch_lq import exact
 from torch_lq.modules.cholesky import sigma_gradient
 from torch_lq.collectors import PerturbedRolloutCollector
-from torch_lq.errors import DivergedRolloutError
+from torch_lq.errors import DivergedRolloutError, StaleBatchError
 from torch_lq.objectives.sbrpg import SBRPGLoss
 from torch_lq.optim import PolicyOptimizer
 from torch_lq.modules import GaussianLinearPolicy
@@ -155,6 +155,20 @@ class TestPullbackAndSurrogate:
             loss(one_point)
         with pytest.raises(ValueError, match="pullback"):
             SBRPGLoss(policy, gamma=0.5, tau=0.1, pullback="sqrt")
+
+    @pytest.mark.parametrize("moved", ["K", "L_raw"])
+    def test_stale_batch_is_refused(self, paper_system, moved):
+        """A batch drawn at (K, L) whose policy has stepped since (no update_policy_weights_) would apply
+        the estimate at the wrong point: StaleBatchError, the parameters' gradients untouched."""
+        policy = GaussianLinearPolicy(K=K_OFF, Sigma=SIGMA_OFF)
+        loss = SBRPGLoss(policy, gamma=paper_system.gamma, tau=paper_system.tau)
+        batch = collector_for(paper_system, policy, rollouts=20).rollout()
+        loss(batch)                                                   # fresh: accepted
+        with torch.no_grad():
+            getattr(policy, moved).add_(1e-3)
+        with pytest.raises(StaleBatchError, match="stale batch"):
+            loss(batch)
+        assert policy.K.grad is None and policy.L_raw.grad is None
 
 
 class TestTrainer:

@@ -6,7 +6,7 @@ Each subclasses the standard exception a caller would catch for the same trouble
 from __future__ import annotations
 
 __all__ = ["UnstableGainError", "ConvergenceError", "NonPositiveDefiniteError", "LineSearchError",
-           "DivergedRolloutError", "IdentificationError"]
+           "DivergedRolloutError", "IdentificationError", "StaleBatchError"]
 
 
 class UnstableGainError(ValueError):
@@ -34,3 +34,8 @@ class IdentificationError(RuntimeError):
     """An estimate made from sampled transitions is unusable: a singular regression design (the data
     do not excite every direction), an estimated Q-function whose H_uu is not positive definite, or
     an identified system whose Riccati equation has no stabilising solution."""
+
+
+class StaleBatchError(ValueError):
+    """A zeroth-order batch was collected at other policy parameters than the loss's current ones,
+    so its gradient estimate belongs to another point."""

@@ -9,7 +9,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torch_lq import _validation as V
-from torch_lq.errors import DivergedRolloutError
+from torch_lq.errors import DivergedRolloutError, StaleBatchError
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
 from torch_lq.modules.policy import GaussianLinearPolicy
 from torch_lq.objectives.pathwise_cv import PathwiseControlVariate, trajectory_moments
@@ -136,6 +136,7 @@ class SBRPGLoss(LossModule):
         perturbation_K: NestedKey = ("perturbation", "K")
         perturbation_L: NestedKey = ("perturbation", "L")
         scale_tril: NestedKey = ("policy", "scale_tril")
+        policy_K: NestedKey = ("policy", "K")
         env_steps: NestedKey = ("collector", "env_steps")
         noise_state: NestedKey = "discounted_noise_state"
         noise_moment: NestedKey = "discounted_noise_moment"
@@ -194,13 +195,29 @@ class SBRPGLoss(LossModule):
             raise ValueError(f"SBRPGLoss expects a batch of shape [..., rollouts, time], got {tuple(tensordict.shape)}")
         with torch.no_grad():
             stats = self._estimates(tensordict)
-        K_param, L_raw = self.actor_network_params["K"], self.actor_network_params["L_raw"]
-        L_theta = self.actor_network.raw_to_cholesky(L_raw)
+        with self.actor_network_params.to_module(self.actor_network):
+            K_param, L_theta = self.actor_network.K, self.actor_network.raw_to_cholesky(self.actor_network.L_raw)
+        self._check_not_stale(tensordict, K_param.detach(), L_theta.detach())
         surrogate = (stats["direction_K"] * K_param).sum() + (stats["grad_Sigma"] * (L_theta @ L_theta.mT)).sum()
         out = TensorDict(loss_objective=stats["cost_estimate"] + (surrogate - surrogate.detach()), batch_size=[])
         for key in self.out_keys[1:]:
             out.set(key, stats[key])
         return out
+
+    def _check_not_stale(self, batch: TensorDictBase, K: torch.Tensor, L: torch.Tensor) -> None:
+        """The estimates are of the gradient at the (K, L) the batch was drawn at, and the surrogate
+        applies them at the loss's current parameters: the two must be the same point.
+
+        Raises:
+            StaleBatchError: they differ (e.g. a multi-worker collector whose workers have not
+                received ``update_policy_weights_()`` since the last step).
+        """
+        K_batch = self._get(batch, "policy_K").reshape(-1, *K.shape[-2:])[0]
+        L_batch = self._get(batch, "scale_tril").reshape(-1, *L.shape[-2:])[0]
+        if not (torch.equal(K_batch, K.reshape(-1, *K.shape[-2:])[0]) and
+                torch.equal(L_batch, L.reshape(-1, *L.shape[-2:])[0])):
+            raise StaleBatchError("the batch was collected at other policy parameters than the loss's current ones "
+                                  "(a stale batch): call collector.update_policy_weights_() after every step")
 
     def _estimates(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         cost = self._get(batch, "cost").sum(-1).flatten()                           # f̂_i   [N]
