@@ -37,6 +37,7 @@ from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 
+from torch_lq import _validation as V
 from torch_lq.envs import LQEnv
 from torch_lq.modules import GaussianLinearPolicy
 
@@ -218,11 +219,12 @@ def rollout_statistics(env: LQEnv, K: torch.Tensor, L: torch.Tensor, *, horizon:
 
 
 def _check_radius(radius) -> tuple[float, float]:
+    """(r₁, r₂) from a positive number r (r₁ = r₂ = r) or a pair."""
     pair = radius if isinstance(radius, (tuple, list)) else (radius, radius)
-    if len(pair) != 2 or not all(isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r)
-                                 and r > 0 for r in pair):
-        raise ValueError(f"radius must be a positive number r (r₁ = r₂ = r) or a pair (r₁, r₂), got {radius!r}")
-    return float(pair[0]), float(pair[1])
+    if len(pair) != 2:
+        raise V.InvalidValueError(f"radius must be a positive number r (r₁ = r₂ = r) or a pair (r₁, r₂), "
+                                  f"got {radius!r}")
+    return tuple(V.check_number(name, r, low=0.0, low_open=True) for name, r in zip(("radius r₁", "radius r₂"), pair))
 
 
 class PerturbedRolloutCollector(BaseCollector):
@@ -315,7 +317,7 @@ class PerturbedRolloutCollector(BaseCollector):
         self.env = self._make_env(create_env_fn, create_env_kwargs)
         self.storing_device, self._traj_pool = self._torchrl_options(torchrl_options, self.env.device)
         self.policy = self._get_policy(policy, policy_factory)
-        self.horizon = self._positive_int("max_frames_per_traj", max_frames_per_traj)
+        self.horizon = V.check_int("max_frames_per_traj", max_frames_per_traj)
         self.rollouts = self._check_layout(frames_per_batch)
         if not 0.0 < gamma < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}")
@@ -369,12 +371,6 @@ class PerturbedRolloutCollector(BaseCollector):
                                  f"(make_env(..., device=...)) and leave {name}=None")
         storing = options.get("storing_device")
         return (None if storing is None else torch.device(storing)), options.get("traj_pool")
-
-    @staticmethod
-    def _positive_int(name: str, value) -> int:
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        return value
 
     @staticmethod
     def _make_env(create_env_fn, create_env_kwargs) -> LQEnv:
