@@ -18,8 +18,7 @@ This is a leaf module: it imports only the standard library, numpy and torch.
 Validators that still live elsewhere (their files were being edited when the others were migrated;
 each is to be migrated to the helper named after it):
 
-- ``collectors/perturbed.py``: ``_positive_int`` → :func:`check_int`; ``_check_radius`` → :func:`check_number`
-  with ``low=0, low_open=True`` on each of r₁, r₂ (the pair logic stays there); ``orthogonal`` → :func:`check_bool`.
+- ``collectors/perturbed.py``: ``orthogonal`` → :func:`check_bool`.
 - ``trainers/population.py`` ``history_every`` → :func:`check_int`; ``system.py`` ``additive`` →
   :func:`check_bool`; ``sweep/executors.py`` ``workers`` and ``sweep/runner.py`` ``threads`` → :func:`check_int`
   (the sweep CLI catches only ValueError: a wrong kind would then need catching there too).
