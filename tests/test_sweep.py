@@ -242,7 +242,7 @@ def test_an_inadmissible_result_is_not_ok(monkeypatch, tmp_path):
 
     monkeypatch.setattr(executors.api, "train", train)
     outcome = executors.run_cell(cell, grid.systems[cell.system])
-    assert outcome["status"] == "inadmissible" and "not mean-square stabilising" in outcome["error"]
+    assert outcome["status"] == "inadmissible" and "not admissible" in outcome["error"]
     assert outcome["admissible"] is False and outcome["iterations"] == 3
 
 

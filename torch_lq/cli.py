@@ -224,7 +224,7 @@ class _NotAdmissible(Exception):
 
     def __init__(self, result: dict, stopped: str | None) -> None:
         super().__init__("the returned policy is not mean-square stabilising (ρ(γ𝓛_K) ≥ 1, or K, Σ not finite, "
-                         "or Σ not positive definite): its cost is infinite"
+                         "or Σ not a covariance of finite cost): its cost is infinite"
                          + (f" (the learner stopped early: {stopped})" if stopped else ""))
         self.result = result
 

@@ -56,8 +56,8 @@ def run_cell(cell: Cell, system: dict, threads: int = 1) -> dict:
                     wall_s=time.perf_counter() - start)
     last = result.history[-1]
     status, error = ("ok", "") if result.admissible else (
-        "inadmissible", "the returned policy is not mean-square stabilising (ρ(γ𝓛_K) ≥ 1, or K, Σ not finite, "
-                        "or Σ not positive definite; docs/theory.md §2)")
+        "inadmissible", "the returned policy is not admissible (ρ(γ𝓛_K) ≥ 1, K or Σ not finite, or Σ not a "
+                        "covariance of finite cost; docs/theory.md §2)")
     return dict(relative_error=result.relative_error, abs_error=last["abs_error"], cost=result.cost,
                 optimal_cost=result.optimum.cost, env_steps=result.env_steps, iterations=result.iterations,
                 wall_s=time.perf_counter() - start, admissible=result.admissible, status=status, error=error,
