@@ -21,7 +21,7 @@ from torch_lq.errors import ConvergenceError
 
 __all__ = ["KRONECKER_MAX_DIM", "ROUNDING_FACTOR", "effective_tol", "rounding_tol", "fro_norm", "apply_factors",
            "operator_matrix", "operator_radius", "is_stable_stack", "radius_text", "solve_stein", "stein_residual",
-           "smith", "trace"]
+           "smith", "trace", "psd_factor"]
 
 #: Largest state dimension solved with the dense (Kronecker) operator; above it, doubling.
 KRONECKER_MAX_DIM = 16
@@ -315,3 +315,12 @@ def smith(F0: torch.Tensor, Y: torch.Tensor, *, tol: float, max_doublings: int =
 
 def trace(X: torch.Tensor) -> torch.Tensor:
     return X.diagonal(dim1=-2, dim2=-1).sum(-1)
+
+
+def psd_factor(M: torch.Tensor) -> torch.Tensor:
+    """F with F Fᵀ = M for a symmetric M ⪰ 0: the Cholesky factor, or V diag(√λ₊) if M is singular."""
+    F, info = torch.linalg.cholesky_ex(M)
+    if int(info) == 0:
+        return F
+    eigvals, eigvecs = torch.linalg.eigh(M)
+    return eigvecs * eigvals.clamp_min(0).sqrt()

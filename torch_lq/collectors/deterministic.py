@@ -20,6 +20,7 @@ import math
 import torch
 
 from torch_lq import _validation as V
+from torch_lq.linalg import psd_factor
 from torch_lq.system import LQSystem
 
 __all__ = ["DeterministicRollouts"]
@@ -78,8 +79,8 @@ class DeterministicRollouts:
         self.channel_u = cu.to(self.device) + s.C.shape[0]
         self.noise_channels = s.C.shape[0] + s.D.shape[0]
         self.rank_one = bool(torch.equal(torch.cat([cx, cu + s.C.shape[0]]), torch.arange(self.noise_channels)))
-        self.W_factor = None if s.W is None else put(_psd_factor(s.W))
-        self.X0_factor = put(_psd_factor(s.X0))
+        self.W_factor = None if s.W is None else put(psd_factor(s.W))
+        self.X0_factor = put(psd_factor(s.X0))
 
     @property
     def state_dim(self) -> int:
@@ -215,10 +216,3 @@ class DeterministicRollouts:
         return out
 
 
-def _psd_factor(M: torch.Tensor) -> torch.Tensor:
-    """F with F Fᵀ = M for a symmetric M ⪰ 0: the Cholesky factor, or V diag(√λ₊) if M is singular."""
-    F, info = torch.linalg.cholesky_ex(M)
-    if int(info) == 0:
-        return F
-    eigvals, eigvecs = torch.linalg.eigh(M)
-    return eigvecs * eigvals.clamp_min(0).sqrt()

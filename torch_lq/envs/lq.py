@@ -20,6 +20,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torch_lq import _validation as V
+from torch_lq.linalg import psd_factor
 from torch_lq.system import LQSystem
 
 __all__ = ["LQEnv", "NOISE_LAWS"]
@@ -29,15 +30,6 @@ NOISE_LAWS = ("gaussian", "rademacher")
 
 #: The integer dtype of the same width in which the ``state`` entry holds x bit for bit.
 _STATE_STORAGE = {torch.float64: torch.int64, torch.float32: torch.int32}
-
-
-def _psd_factor(M: torch.Tensor) -> torch.Tensor:
-    """F with F Fᵀ = M for a symmetric M ⪰ 0: the Cholesky factor, or V diag(√λ₊) if M is singular."""
-    F, info = torch.linalg.cholesky_ex(M)
-    if int(info) == 0:
-        return F
-    eigvals, eigvecs = torch.linalg.eigh(M)
-    return eigvecs * eigvals.clamp_min(0).sqrt()
 
 
 class LQEnv(EnvBase):
@@ -161,13 +153,13 @@ class LQEnv(EnvBase):
         G = torch.zeros(1 + p + q, m, m + n + self.additive_noise_dim, dtype=s.dtype, device=s.device)
         G[0, :, :m], G[0, :, m:m + n] = s.A, s.B
         if s.W is not None:
-            G[0, :, m + n:] = _psd_factor(s.W)
+            G[0, :, m + n:] = psd_factor(s.W)
         G[1:1 + p, :, :m] = s.C
         G[1 + p:, :, m:m + n] = s.D
         self.register_buffer("dynamics_matrix", G.reshape(-1, G.shape[-1]).mT.contiguous())
         self.register_buffer("reward_matrix", -torch.block_diag(s.Q, s.R))
         self.register_buffer("ones_column", torch.ones(m + n, 1, dtype=s.dtype, device=s.device))
-        self.register_buffer("initial_factor", _psd_factor(s.X0))
+        self.register_buffer("initial_factor", psd_factor(s.X0))
 
     def _make_spec(self) -> None:
         bs, dtype, device = self.batch_size, self.system.dtype, self.device
