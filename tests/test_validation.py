@@ -20,7 +20,7 @@ def test_is_a_leaf_module():
     tree = ast.parse(pathlib.Path(V.__file__).read_text())
     modules = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     modules |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
-    assert modules <= {"__future__", "json", "math", "numbers", "tomllib", "pathlib", "typing", "numpy", "torch"}
+    assert modules <= {"__future__", "argparse", "json", "math", "numbers", "tomllib", "pathlib", "typing", "numpy", "torch"}
 
 
 def test_error_classes():

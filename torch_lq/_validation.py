@@ -27,6 +27,7 @@ each is to be migrated to the helper named after it):
 """
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import numbers
@@ -37,7 +38,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-__all__ = ["ValidationError", "InvalidTypeError", "InvalidValueError", "SEED_LIMIT", "SYMMETRY_RTOL", "MAX_FILE_DEPTH",
+__all__ = ["positive_int_argument", "ValidationError", "InvalidTypeError", "InvalidValueError", "SEED_LIMIT", "SYMMETRY_RTOL", "MAX_FILE_DEPTH",
            "check_int", "check_number", "check_gamma", "check_seed", "check_generator", "check_bool", "check_choice",
            "check_float_dtype",
            "real_tensor", "check_shape", "check_symmetric", "definiteness_floor", "check_positive_semidefinite",
@@ -81,6 +82,17 @@ def _is_bool(value: Any) -> bool:
 # ------------------------------------------------------------------------------------------ scalars
 def _int_text(low: int) -> str:
     return {0: "a non-negative integer", 1: "a positive integer"}.get(low, f"an integer ≥ {low}")
+
+
+def positive_int_argument(text: str) -> int:
+    """An argparse ``type=`` for a command-line integer ≥ 1 (argparse adds the option's name)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
 
 
 def check_int(name: str, value: Any, *, low: int = 1) -> int:

@@ -234,16 +234,6 @@ def _flag(option: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------ parser
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -274,7 +264,7 @@ def _algorithm(text: str) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="python -m torch_lq", description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=_positive_int, default=1,
+    parser.add_argument("--threads", type=V.positive_int_argument, default=1,
                         help="torch.set_num_threads (default 1: these problems are small, and extra "
                              "threads mostly add contention)")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -294,15 +284,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("simulate", "Monte Carlo discounted cost (incl. τ log π) of a policy through LQEnv", _cmd_simulate)
     p.add_argument("--policy", required=True, metavar="POLICY", help="file with K (n×m) and Sigma (n×n)")
-    p.add_argument("--rollouts", type=_positive_int, default=4096, help="number of trajectories N")
-    p.add_argument("--steps", type=_positive_int, default=50, help="trajectory length L")
+    p.add_argument("--rollouts", type=V.positive_int_argument, default=4096, help="number of trajectories N")
+    p.add_argument("--steps", type=V.positive_int_argument, default=50, help="trajectory length L")
     p.add_argument("--seed", type=_seed, default=0, help="integer in [0, 2**63)")
 
     p = command("train", "train a linear policy with RPG, IPO, SB-RPG, ZO or a registered algorithm", _cmd_train)
     p.add_argument("--algo", required=True, type=_algorithm, metavar="ALGO",
                    help="rpg, ipo, sbrpg, zo, or any algorithm registered with "
                         "torch_lq.trainers.api.register_algorithm")
-    p.add_argument("--iterations", type=_positive_int, help="iterations (rpg: 250, ipo: 10)")
+    p.add_argument("--iterations", type=V.positive_int_argument, help="iterations (rpg: 250, ipo: 10)")
     p.add_argument("--lr-K", dest="lr_K", type=_positive_float,
                    help="η₁ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised step, default 0.5; "
                         "zo: default 0.1)")
@@ -317,9 +307,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep DIR current while training: DIR/<algo>_curve.csv (a row per iteration) and "
                         "DIR/checkpoint.pt (every few seconds, at the end and on Ctrl-C)")
     p.add_argument("--resume", metavar="DIR", help="continue the run checkpointed in DIR (same settings)")
-    p.add_argument("--rollouts", type=_positive_int,
+    p.add_argument("--rollouts", type=V.positive_int_argument,
                    help="sbrpg: perturbations M per iteration; zo: rollouts per iteration")
-    p.add_argument("--horizon", type=_positive_int,
+    p.add_argument("--horizon", type=V.positive_int_argument,
                    help="sbrpg, zo, ce, lspi: rollout length l, steps per trajectory (sbrpg: default from γ; "
                         "zo: the same, 200 at γ = 1; ce, lspi: 20)")
     p.add_argument("--radius", type=_positive_float,
@@ -328,10 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pullback", choices=["cholesky", "paper"], help="sbrpg: Σ pull-back, default cholesky")
     p.add_argument("--paper-settings", action="store_true",
                    help="sbrpg: the paper's algorithm (one-point, ½L⁻¹ĝ pull-back, fixed η = 0.01, no averaging)")
-    p.add_argument("--budget", type=_positive_int,
+    p.add_argument("--budget", type=V.positive_int_argument,
                    help="sbrpg, zo, ce, lspi: hard cap on environment steps (default sbrpg, zo, lspi: 1000000; "
                         "ce: 100000)")
-    p.add_argument("--seeds", type=_positive_int, metavar="S",
+    p.add_argument("--seeds", type=V.positive_int_argument, metavar="S",
                    help="sbrpg: S learners in one batch (seeds --seed, --seed + 1, ...), --budget each; "
                         "--json prints {\"runs\": [...], \"wall_s\"}")
     p.add_argument("--device", help="sbrpg: run the learners there (e.g. cuda; default the CPU)")

@@ -12,6 +12,8 @@ import math
 import sys
 from pathlib import Path
 
+from torch_lq import _validation as V
+
 __all__ = ["add_sweep_commands"]
 
 _THREADS_HELP = ("intra-op torch threads per worker (default 1: the matrices are tiny, so threads do not make "
@@ -28,11 +30,11 @@ def add_sweep_commands(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="results directory: DIR/results.csv, DIR/curves/")
     p.add_argument("--executor", choices=("process", "ray"), default="process",
                    help="process: a local process pool (default); ray: Ray tasks, local or on a cluster")
-    p.add_argument("--workers", type=_positive_int,
+    p.add_argument("--workers", type=V.positive_int_argument,
                    help="parallel cells (process: default the CPU count; ray: default as many as Ray schedules)")
     p.add_argument("--ray-address", metavar="ADDRESS",
                    help="Ray cluster to submit to ('auto': the one `ray start` runs here); default a local Ray")
-    p.add_argument("--worker-threads", type=_positive_int, default=1, help=_THREADS_HELP)
+    p.add_argument("--worker-threads", type=V.positive_int_argument, default=1, help=_THREADS_HELP)
     p.add_argument("--retry-failed", action="store_true", help="run the cells recorded as failed again")
     p.add_argument("--json", action="store_true", help="print one JSON summary, no progress bar")
     p.set_defaults(func=_cmd_sweep)
@@ -100,11 +102,3 @@ def _fail(message: str, status: int):
     raise SystemExit(status)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
