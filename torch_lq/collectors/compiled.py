@@ -41,6 +41,23 @@ from torch_lq.envs import LQEnv
 __all__ = ["RolloutKernel", "rollout_sums", "rollout_sums_fused", "columns_function"]
 
 
+def _accumulate(sums: tuple, g: torch.Tensor, stage: torch.Tensor, x: torch.Tensor, eps: torch.Tensor,
+                eye: torch.Tensor) -> tuple:
+    """(f̂, S, W, E) + γ^t (stage cost, x xᵀ, ε xᵀ, ε εᵀ − I): one step of the discounted sums (None: t = 0)."""
+    terms = (stage, x.unsqueeze(-1) * x.unsqueeze(-2), eps.unsqueeze(-1) * x.unsqueeze(-2),
+             eps.unsqueeze(-1) * eps.unsqueeze(-2) - eye)
+    if sums[0] is None:
+        return tuple(g * term for term in terms)
+    return tuple(total + g * term for total, term in zip(sums, terms))
+
+
+def _finish(cost, S, W, E, batch: torch.Size, m: int, n: int) -> tuple[torch.Tensor, ...]:
+    """The sums at the full batch shape, an overflowed (NaN) rollout reported as +inf."""
+    inf = math.inf
+    return (cost.expand(batch).nan_to_num(nan=inf), S.expand(*batch, m, m).nan_to_num(nan=inf),
+            W.expand(*batch, n, m).nan_to_num(nan=inf), E.expand(*batch, n, n).clone())
+
+
 def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
                  L: torch.Tensor, dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, log_norm: torch.Tensor,
                  discount: torch.Tensor, tau: float) -> tuple[torch.Tensor, ...]:
@@ -71,19 +88,12 @@ def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tens
         u = -(K @ x.unsqueeze(-1)).squeeze(-1) + (L @ eps.unsqueeze(-1)).squeeze(-1)
         g = discount[t]
         stage = ((x @ Q) * x).sum(-1) + ((u @ R) * u).sum(-1) + tau * (-0.5 * (eps * eps).sum(-1) - log_norm)
-        moments = (x.unsqueeze(-1) * x.unsqueeze(-2), eps.unsqueeze(-1) * x.unsqueeze(-2),
-                   eps.unsqueeze(-1) * eps.unsqueeze(-2) - eye)
-        if cost is None:
-            cost, S, W, E = g * stage, g * moments[0], g * moments[1], g * moments[2]
-        else:
-            cost, S, W, E = cost + g * stage, S + g * moments[0], W + g * moments[1], E + g * moments[2]
+        cost, S, W, E = _accumulate((cost, S, W, E), g, stage, x, eps, eye)
         batch = u.shape[:-1]
         inputs = torch.cat([x.expand(*batch, m), u, w[..., pq:].expand(*batch, w.shape[-1] - pq)], dim=-1)
         Y = (inputs @ dynamics).unflatten(-1, (1 + pq, m))
         x = Y[..., 0, :] + (w[..., :pq].unsqueeze(-2) @ Y[..., 1:, :]).squeeze(-2) if pq else Y[..., 0, :]
-    batch, inf = x.shape[:-1], math.inf
-    return (cost.expand(batch).nan_to_num(nan=inf), S.expand(*batch, m, m).nan_to_num(nan=inf),
-            W.expand(*batch, n, m).nan_to_num(nan=inf), E.expand(*batch, n, n).clone())
+    return _finish(cost, S, W, E, x.shape[:-1], m, n)
 
 
 def rollout_sums_fused(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
@@ -104,19 +114,12 @@ def rollout_sums_fused(x0: torch.Tensor, action_noise: torch.Tensor, noise: torc
         g = discount[t]
         stage = (x.unsqueeze(-1) * Q * x.unsqueeze(-2)).sum((-2, -1)) + (u.unsqueeze(-1) * R * u.unsqueeze(-2)).sum(
             (-2, -1)) + tau * (-0.5 * (eps * eps).sum(-1) - log_norm)
-        moments = (x.unsqueeze(-1) * x.unsqueeze(-2), eps.unsqueeze(-1) * x.unsqueeze(-2),
-                   eps.unsqueeze(-1) * eps.unsqueeze(-2) - eye)
-        if cost is None:
-            cost, S, W, E = g * stage, g * moments[0], g * moments[1], g * moments[2]
-        else:
-            cost, S, W, E = cost + g * stage, S + g * moments[0], W + g * moments[1], E + g * moments[2]
+        cost, S, W, E = _accumulate((cost, S, W, E), g, stage, x, eps, eye)
         batch = u.shape[:-1]
         inputs = torch.cat([x.expand(*batch, m), u, w[..., pq:].expand(*batch, w.shape[-1] - pq)], dim=-1)
         coef = torch.cat([torch.ones_like(w[..., :1]), w[..., :pq]], dim=-1)              # (1, w_1, ..., w_pq)
         x = (inputs[..., :, None, None] * G * coef[..., None, :, None]).sum((-3, -2))
-    batch, inf = x.shape[:-1], math.inf
-    return (cost.expand(batch).nan_to_num(nan=inf), S.expand(*batch, m, m).nan_to_num(nan=inf),
-            W.expand(*batch, n, m).nan_to_num(nan=inf), E.expand(*batch, n, n).clone())
+    return _finish(cost, S, W, E, x.shape[:-1], m, n)
 
 
 def columns_function(dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, discount: torch.Tensor, tau: float):
