@@ -44,7 +44,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-__all__ = ["trajectory_moments", "PathwiseControlVariate"]
+__all__ = ["trajectory_moments", "PathwiseControlVariate", "pair_control_variates", "pathwise_estimates"]
 
 
 def _lagged(x: torch.Tensor, x_next: torch.Tensor, lags: int) -> torch.Tensor:
@@ -81,6 +81,11 @@ def trajectory_moments(x: torch.Tensor, eps: torch.Tensor, x_next: torch.Tensor,
                 lead_noise=torch.einsum("t,...tp,...tn->...pn", w, lead, eps))
 
 
+def _matvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """A v for A [*batch, p, N], v [*batch, N] (a plain matrix-vector product without batch dims)."""
+    return A @ v if v.ndim == 1 else (A @ v.unsqueeze(-1)).squeeze(-1)
+
+
 class PathwiseControlVariate(nn.Module):
     """The fitted prediction Y of the pathwise gradient for one kind of pair (module docstring).
 
@@ -95,10 +100,13 @@ class PathwiseControlVariate(nn.Module):
         lower: δ and Y are lower triangular (L-pairs).
         forget: the forgetting factors λ ∈ [0, 1) tried at each batch.
         ridge: ridge ρ·mean(diag zᵀz) added to the normal equations.
+        batch_shape: independent fits, one per element of these leading dims (e.g. (S,) for the S learners of
+            :class:`~torch_lq.trainers.population.PopulationSBRPGTrainer`); every input then carries them in
+            front, and each fit sees only its own inputs.
     """
 
     def __init__(self, n: int, k: int, p0: int, p1: int, *, lower: bool, forget: Sequence[float] = (0.5, 0.95),
-                 ridge: float = 1e-6, dtype=torch.float64, device=None) -> None:
+                 ridge: float = 1e-6, batch_shape: Sequence[int] = (), dtype=torch.float64, device=None) -> None:
         super().__init__()
         if not forget or not all(0.0 <= lam < 1.0 for lam in forget):
             raise ValueError(f"forget must be a non-empty sequence of factors in [0, 1), got {forget!r}")
@@ -112,61 +120,107 @@ class PathwiseControlVariate(nn.Module):
             rows, cols = torch.arange(n, device=device).repeat_interleave(k), torch.arange(k, device=device).repeat(n)
         self.register_buffer("rows", rows, persistent=False)
         self.register_buffer("cols", cols, persistent=False)
-        p = n * (p0 + p1) + len(rows)
-        self.register_buffer("gram", torch.zeros(len(self.forget), p, p, dtype=dtype, device=device))
-        self.register_buffer("moment", torch.zeros(len(self.forget), p, dtype=dtype, device=device))
+        p, batch = n * (p0 + p1) + len(rows), tuple(batch_shape)
+        self.register_buffer("gram", torch.zeros(*batch, len(self.forget), p, p, dtype=dtype, device=device))
+        self.register_buffer("moment", torch.zeros(*batch, len(self.forget), p, dtype=dtype, device=device))
 
     def _features(self, delta: torch.Tensor, F0: torch.Tensor, F1: torch.Tensor) -> torch.Tensor:
-        return torch.cat([(delta @ F0.mT).flatten(1), (delta @ F1.mT).flatten(1), delta[:, self.rows, self.cols]], 1)
+        return torch.cat([(delta @ F0.mT).flatten(-2), (delta @ F1.mT).flatten(-2), delta[..., self.rows, self.cols]], -1)
 
     def _prediction(self, beta: torch.Tensor, F0: torch.Tensor, F1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(Y⁰, Ȳ) [..., N, n, k] for coefficients β [..., q]: Y⁰ = β₀F⁰, Ȳ = β₁F¹ + C (lower triangle for L-pairs)."""
+        """(Y⁰, Ȳ) [*batch, λ, 2, N, n, k] for coefficients β [*batch, λ, 2, q] and features F [*batch, N, p, k]:
+        Y⁰ = β₀F⁰, Ȳ = β₁F¹ + C (lower triangle for L-pairs)."""
         n, q0, q1 = self.n, self.n * self.p0, self.n * (self.p0 + self.p1)
         C = beta.new_zeros(*beta.shape[:-1], n, self.k)
         C[..., self.rows, self.cols] = beta[..., q1:]
-        Y0 = torch.einsum("...np,ipk->...ink", beta[..., :q0].unflatten(-1, (n, self.p0)), F0)
-        Y1 = torch.einsum("...np,ipk->...ink", beta[..., q0:q1].unflatten(-1, (n, self.p1)), F1) + C.unsqueeze(-3)
+        F0, F1 = F0.unsqueeze(-4).unsqueeze(-4), F1.unsqueeze(-4).unsqueeze(-4)           # [*batch, 1, 1, N, p, k]
+        Y0 = torch.einsum("...np,...ipk->...ink", beta[..., :q0].unflatten(-1, (n, self.p0)), F0)
+        Y1 = torch.einsum("...np,...ipk->...ink", beta[..., q0:q1].unflatten(-1, (n, self.p1)), F1) + C.unsqueeze(-3)
         return (Y0.tril(), Y1.tril()) if self.lower else (Y0, Y1)
 
     @torch.no_grad()
     def forward(self, h: torch.Tensor, delta: torch.Tensor, F0: torch.Tensor, F1: torch.Tensor, *,
-                dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """The estimate ĝ [n, k] and the variance ratio Σ(h − ⟨δ, Y⟩)²/Σh² of the half-differences.
+                dim: int, update: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The estimate ĝ [*batch, n, k] and the variance ratio Σ(h − ⟨δ, Y⟩)²/Σh² [*batch] of the half-differences.
 
         Args:
-            h: the pairs' half-differences ½(f̂(θ+δ_i) − f̂(θ−δ_i)) [N].
-            delta: the perturbations δ_i [N, n, k].
-            F0: zero-mean features [N, p0, k] (from the pair's own rollouts).
-            F1: other features [N, p1, k] (from rollouts that share ω_i but not δ_i).
+            h: the pairs' half-differences ½(f̂(θ+δ_i) − f̂(θ−δ_i)) [*batch, N].
+            delta: the perturbations δ_i [*batch, N, n, k].
+            F0: zero-mean features [*batch, N, p0, k] (from the pair's own rollouts).
+            F1: other features [*batch, N, p1, k] (from rollouts that share ω_i but not δ_i).
             dim: the dimension d of the perturbed parameter.
+            update: [*batch] bool, the fits whose running normal equations take this batch (default all;
+                the others' inputs are ignored and their estimates are not to be used).
 
         The even pairs use the coefficients fitted on the odd ones (plus the running normal equations) and
         vice versa, for every λ at once (one batched solve).  Updates the running normal equations with this
         batch after using them.
         """
-        N = len(h)
+        N = h.shape[-1]
         sq_norm = (delta * delta).sum((-2, -1))
-        plain = dim * ((h / sq_norm).view(-1, 1, 1) * delta).mean(0)
+        plain = dim * ((h / sq_norm)[..., None, None] * delta).mean(-3)
         one = torch.ones((), dtype=h.dtype, device=h.device)
-        z = self._features(delta, F0, F1)
+        z = self._features(delta, F0, F1)                                          # [*batch, N, p]
         lam = torch.tensor(self.forget, dtype=z.dtype, device=z.device)
         if N >= 2:
-            odd, even = z[1::2], z[0::2]
-            gram = torch.stack([odd.mT @ odd, even.mT @ even])                     # fitted on, for even / odd
-            moment = torch.stack([odd.mT @ h[1::2], even.mT @ h[0::2]])
-            G = lam.view(-1, 1, 1, 1) * self.gram.unsqueeze(1) + gram              # [λ, 2, p, p]
-            b = lam.view(-1, 1, 1) * self.moment.unsqueeze(1) + moment             # [λ, 2, p]
+            odd, even = z[..., 1::2, :], z[..., 0::2, :]
+            gram = torch.stack([odd.mT @ odd, even.mT @ even], -3)                 # fitted on, for even / odd
+            moment = torch.stack([_matvec(odd.mT, h[..., 1::2]), _matvec(even.mT, h[..., 0::2])], -2)
+            G = lam.view(-1, 1, 1, 1) * self.gram.unsqueeze(-3) + gram.unsqueeze(-4)    # [*batch, λ, 2, p, p]
+            b = lam.view(-1, 1, 1) * self.moment.unsqueeze(-2) + moment.unsqueeze(-3)   # [*batch, λ, 2, p]
             ridge = self.ridge * G.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(torch.finfo(h.dtype).tiny)
-            eye = torch.eye(z.shape[1], dtype=z.dtype, device=z.device)
-            beta = torch.linalg.solve(G + ridge[..., None, None] * eye, b)
-            Y0, Y1 = self._prediction(beta, F0, F1)                                # [λ, 2, N, n, k]
+            eye = torch.eye(z.shape[-1], dtype=z.dtype, device=z.device)
+            # solve_ex: no host synchronisation, no error on a singular fit (any β keeps the estimate unbiased,
+            # a non-finite ratio falls back to the plain one)
+            beta = torch.linalg.solve_ex(G + ridge[..., None, None] * eye, b)[0]
+            Y0, Y1 = self._prediction(beta, F0, F1)                                # [*batch, λ, 2, N, n, k]
             parity, index = torch.arange(N, device=h.device) % 2, torch.arange(N, device=h.device)
-            Y0, Y1 = Y0[:, parity, index], Y1[:, parity, index]                    # [λ, N, n, k]
-            residual = h - (delta * (Y0 + Y1)).sum((-2, -1))                         # [λ, N]
-            ratio = (residual * residual).sum(-1) / (h * h).sum().clamp_min(torch.finfo(h.dtype).tiny)
-            j = int(ratio.argmin())
-        self.gram.mul_(lam.view(-1, 1, 1)).add_(z.mT @ z)
-        self.moment.mul_(lam.view(-1, 1)).add_(z.mT @ h)
-        if N < 2 or not ratio[j] < 1:
-            return plain, one
-        return Y1[j].mean(0) + dim * ((residual[j] / sq_norm).view(-1, 1, 1) * delta).mean(0), ratio[j]
+            Y0, Y1 = Y0[..., parity, index, :, :], Y1[..., parity, index, :, :]    # [*batch, λ, N, n, k]
+            residual = h.unsqueeze(-2) - (delta.unsqueeze(-4) * (Y0 + Y1)).sum((-2, -1))    # [*batch, λ, N]
+            ratio = (residual * residual).sum(-1) / (h * h).sum(-1, keepdim=True).clamp_min(torch.finfo(h.dtype).tiny)
+            j = ratio.argmin(-1, keepdim=True)                                     # the best λ of each fit
+            ratio, residual = ratio.gather(-1, j).squeeze(-1), residual.gather(-2, j.unsqueeze(-1).expand(
+                *residual.shape[:-2], 1, N)).squeeze(-2)
+            Y1 = Y1.gather(-4, j[..., None, None, None].expand(*Y1.shape[:-4], 1, *Y1.shape[-3:])).squeeze(-4)
+        new_gram = lam.view(-1, 1, 1) * self.gram + (z.mT @ z).unsqueeze(-3)
+        new_moment = lam.view(-1, 1) * self.moment + _matvec(z.mT, h).unsqueeze(-2)
+        if update is not None:
+            new_gram = torch.where(update[..., None, None, None], new_gram, self.gram)
+            new_moment = torch.where(update[..., None, None], new_moment, self.moment)
+        self.gram.copy_(new_gram)
+        self.moment.copy_(new_moment)
+        if N < 2:
+            return plain, one.expand(h.shape[:-1])
+        estimate = Y1.mean(-3) + dim * ((residual / sq_norm)[..., None, None] * delta).mean(-3)
+        used = ratio < 1
+        return torch.where(used[..., None, None], estimate, plain), torch.where(used, ratio, one)
+
+
+def pair_control_variates(n: int, m: int, *, lags: int, forget: Sequence[float] = (0.5, 0.95),
+                          batch_shape: Sequence[int] = (), dtype=torch.float64,
+                          device=None) -> tuple[PathwiseControlVariate, PathwiseControlVariate]:
+    """The fits of the K-pairs and of the L-pairs (module docstring's features) for n×m gains and ``lags``
+    future states: what :func:`pathwise_estimates` takes."""
+    opts = dict(forget=forget, batch_shape=batch_shape, dtype=dtype, device=device)
+    return (PathwiseControlVariate(n, m, n, (lags + 1) * m, lower=False, **opts),
+            PathwiseControlVariate(n, n, n + m, lags * m, lower=True, **opts))
+
+
+def pathwise_estimates(cv_K: PathwiseControlVariate, cv_L: PathwiseControlVariate, cost: torch.Tensor,
+                       U: torch.Tensor, V: torch.Tensor, moments: dict[str, torch.Tensor], *,
+                       update: torch.Tensor | None = None) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
+    """(ĝ_K, ratio), (ĝ_L, ratio) of one two-point batch with the pathwise control variates (module docstring).
+
+    The two-point layout [K+U, K−U, (K, L+V), (K, L−V)] is dim 0 of ``cost`` [4, *batch, N] and of every
+    entry of ``moments`` (:func:`trajectory_moments` of each rollout, [4, *batch, N, ·, ·]); U [*batch, N, n, m]
+    and V [*batch, N, n, n] are the perturbations.  ``*batch`` are the fits' batch dims (none for
+    :class:`~torch_lq.objectives.sbrpg.SBRPGLoss`, the learners for the population trainer); ``update`` as in
+    :meth:`PathwiseControlVariate.forward`.
+    """
+    W, E, XE, SK, SL = (moments[name] for name in ("noise_state", "noise_moment", "state_noise", "lead_state",
+                                                   "lead_noise"))
+    F0_L = torch.cat([E[2] + E[3], XE[2] + XE[3]], dim=-2)
+    d_K, d_L = U.shape[-2] * U.shape[-1], V.shape[-1] * (V.shape[-1] + 1) // 2
+    est_K = cv_K((cost[0] - cost[1]) / 2, U, W[0] + W[1], (SK[2] + SK[3]) / 2, dim=d_K, update=update)
+    est_L = cv_L((cost[2] - cost[3]) / 2, V, F0_L, (SL[0] + SL[1]) / 2, dim=d_L, update=update)
+    return est_K, est_L

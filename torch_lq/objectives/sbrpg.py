@@ -12,7 +12,7 @@ from torch_lq import _validation as V
 from torch_lq.errors import DivergedRolloutError, StaleBatchError
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
 from torch_lq.modules.policy import GaussianLinearPolicy
-from torch_lq.objectives.pathwise_cv import PathwiseControlVariate, trajectory_moments
+from torch_lq.objectives.pathwise_cv import pair_control_variates, pathwise_estimates, trajectory_moments
 
 __all__ = ["PULLBACKS", "CONTROL_VARIATES", "SBRPGLoss"]
 
@@ -168,10 +168,8 @@ class SBRPGLoss(LossModule):
         self.gamma, self.tau, self.pullback = float(gamma), float(tau), pullback
         self.control_variates, self.lags = mode, lags
         if mode == "pathwise":
-            n, m = policy.K.shape
-            opts = dict(forget=forget, dtype=policy.K.dtype, device=policy.K.device)
-            self.pathwise_K = PathwiseControlVariate(n, m, n, (lags + 1) * m, lower=False, **opts)
-            self.pathwise_L = PathwiseControlVariate(n, n, n + m, lags * m, lower=True, **opts)
+            self.pathwise_K, self.pathwise_L = pair_control_variates(*policy.K.shape, lags=lags, forget=forget,
+                                                                     dtype=policy.K.dtype, device=policy.K.device)
 
     @property
     def in_keys(self) -> list:
@@ -233,7 +231,7 @@ class SBRPGLoss(LossModule):
         if self.control_variates == "noise":
             (grad_K, ratio_K), (grad_L, ratio_L) = self._antithetic_with_control_variates(batch, cost, dK, dL, d_L)
         elif self.control_variates == "pathwise":
-            (grad_K, ratio_K), (grad_L, ratio_L) = self._antithetic_pathwise(batch, cost, dK, dL, d_L)
+            (grad_K, ratio_K), (grad_L, ratio_L) = self._antithetic_pathwise(batch, cost, dK, dL)
         else:
             grad_K = self._zeroth_order(cost, dK, "perturbation_K")
             grad_L = self._zeroth_order(cost, dL, "perturbation_L", dim=d_L)
@@ -284,18 +282,14 @@ class SBRPGLoss(LossModule):
                              "PerturbedRolloutCollector(estimator='two_point')")
         return U, V
 
-    def _antithetic_pathwise(self, batch, cost, dK, dL, d_L):
+    def _antithetic_pathwise(self, batch, cost, dK, dL):
         """(ĝ_K, ratio), (ĝ_L, ratio) from the antithetic pairs with the pathwise control variates."""
         x, eps, x_next = (self._get(batch, name) for name in ("observation", "action_noise", "next_observation"))
         flat = lambda v: v.flatten(0, -3)                                                      # noqa: E731
         mom = trajectory_moments(flat(x), flat(eps), flat(x_next), gamma=self.gamma, lags=self.lags)
-        f, dK, dL, W, E, XE, SK, SL = self._blocks(batch, cost, dK, dL, mom["noise_state"], mom["noise_moment"],
-                                                  mom["state_noise"], mom["lead_state"], mom["lead_noise"])
+        f, dK, dL, *blocked = self._blocks(batch, cost, dK, dL, *mom.values())
         U, V = self._check_two_point(dK, dL)
-        F0_L = torch.cat([E[2] + E[3], XE[2] + XE[3]], dim=-2)
-        est_K = self.pathwise_K((f[0] - f[1]) / 2, U, W[0] + W[1], (SK[2] + SK[3]) / 2, dim=U[0].numel())
-        est_L = self.pathwise_L((f[2] - f[3]) / 2, V, F0_L, (SL[0] + SL[1]) / 2, dim=d_L)
-        return est_K, est_L
+        return pathwise_estimates(self.pathwise_K, self.pathwise_L, f, U, V, dict(zip(mom, blocked)))
 
     def _antithetic_with_control_variates(self, batch, cost, dK, dL, d_L):
         """(ĝ_K, ratio), (ĝ_L, ratio) from the antithetic pairs with cross-fitted noise control variates."""
