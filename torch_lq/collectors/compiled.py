@@ -58,9 +58,14 @@ def _finish(cost, S, W, E, batch: torch.Size, m: int, n: int) -> tuple[torch.Ten
             W.expand(*batch, n, m).nan_to_num(nan=inf), E.expand(*batch, n, n).clone())
 
 
+def _trajectory(xs: list) -> tuple[torch.Tensor]:
+    """(x_0 … x_l stacked [l + 1, *b, m],) from the states of each step (x_0 may be broadcast)."""
+    return (torch.stack([x.expand(xs[-1].shape) for x in xs]),)
+
+
 def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
                  L: torch.Tensor, dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, log_norm: torch.Tensor,
-                 discount: torch.Tensor, tau: float) -> tuple[torch.Tensor, ...]:
+                 discount: torch.Tensor, tau: float, states: bool = False) -> tuple[torch.Tensor, ...]:
     """(f̂, S, W, E) of the module docstring for batch dims ``*b`` (the function that is compiled).
 
     Args:
@@ -73,18 +78,22 @@ def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tens
         log_norm: Σ_i log|L_ii| + (n/2) log 2π [*b] (the policy's log normaliser).
         discount: γ^t [l].
         tau: temperature τ.
+        states: also return the trajectory x_0 … x_l [l + 1, *b, m] (for the pathwise control variates'
+            moments, :func:`~torch_lq.objectives.pathwise_cv.trajectory_moments`; as computed, NaN included).
 
     Returns:
-        f̂ [*b], S [*b, m, m], W [*b, n, m], E [*b, n, n]; a rollout whose state overflowed has +inf
-        (never NaN) in f̂ and in its moments.
+        f̂ [*b], S [*b, m, m], W [*b, n, m], E [*b, n, n] (and the trajectory); a rollout whose state
+        overflowed has +inf (never NaN) in f̂ and in its moments.
     """
     m, n = K.shape[-1], K.shape[-2]
     pq = dynamics.shape[-1] // m - 1
     eye = torch.eye(n, dtype=K.dtype, device=K.device)
     x = x0
     cost = S = W = E = None
+    xs = []
     for t in range(discount.shape[0]):
         eps, w = action_noise[t], noise[t]
+        xs.append(x)
         u = -(K @ x.unsqueeze(-1)).squeeze(-1) + (L @ eps.unsqueeze(-1)).squeeze(-1)
         g = discount[t]
         stage = ((x @ Q) * x).sum(-1) + ((u @ R) * u).sum(-1) + tau * (-0.5 * (eps * eps).sum(-1) - log_norm)
@@ -93,12 +102,13 @@ def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tens
         inputs = torch.cat([x.expand(*batch, m), u, w[..., pq:].expand(*batch, w.shape[-1] - pq)], dim=-1)
         Y = (inputs @ dynamics).unflatten(-1, (1 + pq, m))
         x = Y[..., 0, :] + (w[..., :pq].unsqueeze(-2) @ Y[..., 1:, :]).squeeze(-2) if pq else Y[..., 0, :]
-    return _finish(cost, S, W, E, x.shape[:-1], m, n)
+    return _finish(cost, S, W, E, x.shape[:-1], m, n) + (_trajectory(xs + [x]) if states else ())
 
 
 def rollout_sums_fused(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
                        L: torch.Tensor, dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor,
-                       log_norm: torch.Tensor, discount: torch.Tensor, tau: float) -> tuple[torch.Tensor, ...]:
+                       log_norm: torch.Tensor, discount: torch.Tensor, tau: float,
+                       states: bool = False) -> tuple[torch.Tensor, ...]:
     """:func:`rollout_sums` written with broadcast products and sums over the short matrix dims instead
     of batched matrix products: what ``torch.compile`` fuses into one loop (a batched matmul of 3×1
     matrices is an external library call that the compiler cannot fuse; eagerly this form is slower)."""
@@ -108,8 +118,10 @@ def rollout_sums_fused(x0: torch.Tensor, action_noise: torch.Tensor, noise: torc
     eye = torch.eye(n, dtype=K.dtype, device=K.device)
     x = x0
     cost = S = W = E = None
+    xs = []
     for t in range(discount.shape[0]):
         eps, w = action_noise[t], noise[t]
+        xs.append(x)
         u = (L * eps.unsqueeze(-2)).sum(-1) - (K * x.unsqueeze(-2)).sum(-1)
         g = discount[t]
         stage = (x.unsqueeze(-1) * Q * x.unsqueeze(-2)).sum((-2, -1)) + (u.unsqueeze(-1) * R * u.unsqueeze(-2)).sum(
@@ -119,7 +131,7 @@ def rollout_sums_fused(x0: torch.Tensor, action_noise: torch.Tensor, noise: torc
         inputs = torch.cat([x.expand(*batch, m), u, w[..., pq:].expand(*batch, w.shape[-1] - pq)], dim=-1)
         coef = torch.cat([torch.ones_like(w[..., :1]), w[..., :pq]], dim=-1)              # (1, w_1, ..., w_pq)
         x = (inputs[..., :, None, None] * G * coef[..., None, :, None]).sum((-3, -2))
-    return _finish(cost, S, W, E, x.shape[:-1], m, n)
+    return _finish(cost, S, W, E, x.shape[:-1], m, n) + (_trajectory(xs + [x]) if states else ())
 
 
 def columns_function(dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, discount: torch.Tensor, tau: float):
@@ -179,7 +191,9 @@ class RolloutKernel:
 
     Args:
         system: an :class:`~torch_lq.system.LQSystem` (or an :class:`~torch_lq.envs.LQEnv`, whose
-            packed matrices are used).
+            packed matrices are used), or a list of S systems of the same shapes: one per element of
+            the batch's dim 0 (their matrices, stacked [S, ·, ·], broadcast against the batch dims; such
+            a kernel runs :func:`rollout_sums_fused`, eagerly or compiled, and has no :meth:`columns`).
         horizon: rollout length l.
         gamma: discount γ; tau: temperature τ ≥ 0.
         dtype: torch.float64 (default: the system's) or torch.float32.
@@ -210,21 +224,31 @@ class RolloutKernel:
         horizon, tau = V.check_int("horizon", horizon), V.check_number("tau", tau, low=0.0)
         gamma = V.check_number("gamma", gamma, low=0.0, high=1.0, low_open=True)
         V.check_choice("compile", compile, (None, True, False))
-        env = system if isinstance(system, LQEnv) else LQEnv(system, dtype=dtype, device=device, seed=0)
-        self.env = env
+        if isinstance(system, (list, tuple)) and not system:
+            raise ValueError("system must be an LQSystem, an LQEnv or a non-empty list of LQSystems, got []")
+        envs = [s if isinstance(s, LQEnv) else LQEnv(s, dtype=dtype, device=device, seed=0)
+                for s in (system if isinstance(system, (list, tuple)) else [system])]
+        env = self.env = envs[0]
         self.dtype, self.device = env.dtype, env.device
         self.horizon, self.gamma, self.tau = horizon, float(gamma), float(tau)
-        self.dynamics = env.dynamics_matrix
-        self.Q, self.R = env.system.Q, env.system.R
-        self.initial_factor = env.initial_factor
+        self.systems = len(envs) if isinstance(system, (list, tuple)) else None
+        stack = (lambda get: torch.stack([get(e) for e in envs])) if self.systems else (lambda get: get(env))
+        for e in envs[1:]:
+            if e.dynamics_matrix.shape != env.dynamics_matrix.shape or e.system.R.shape != env.system.R.shape:
+                raise ValueError(f"the systems of a RolloutKernel must have the same shapes, got {e} and {env}")
+        self.dynamics = stack(lambda e: e.dynamics_matrix)
+        self.Q, self.R = stack(lambda e: e.system.Q), stack(lambda e: e.system.R)
+        self.initial_factor = stack(lambda e: e.initial_factor)
         self.discount = self.gamma ** torch.arange(horizon, dtype=self.dtype, device=self.device)
         self.mode = compile
         self.backend = "eager" if compile is False else "inductor"
         self.compile_error: str | None = None
         self.compile_seconds: float | None = None
         self._compiled = None if compile is False else torch.compile(rollout_sums_fused, fullgraph=True)
-        self._columns = columns_function(self.dynamics, self.Q, self.R, self.discount, self.tau)
-        self._columns_compiled = None if compile is False else torch.compile(self._columns, fullgraph=True)
+        self._columns = None if self.systems else columns_function(self.dynamics, self.Q, self.R, self.discount,
+                                                                   self.tau)
+        self._columns_compiled = None if compile is False or self.systems else torch.compile(self._columns,
+                                                                                             fullgraph=True)
 
     @property
     def noise_dim(self) -> int:
@@ -232,15 +256,22 @@ class RolloutKernel:
         return self.env.noise_dim
 
     def __call__(self, x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
-                 L: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """(f̂, S, W, E) (see :func:`rollout_sums`) for x0 [*b, m], ε [l, *b, n], noise [l, *b, ·], K, L."""
+                 L: torch.Tensor, *, states: bool = False,
+                 systems: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+        """(f̂, S, W, E) (see :func:`rollout_sums`) for x0 [*b, m], ε [l, *b, n], noise [l, *b, ·], K, L;
+        ``states``: also the trajectory [l + 1, *b, m].  A kernel of S systems takes batch dim 0 to be
+        its systems in order, or those of the indices ``systems`` (e.g. a subset of learners)."""
         if action_noise.shape[0] != self.horizon or noise.shape[0] != self.horizon:
             raise ValueError(f"action_noise and noise must have horizon={self.horizon} as dim 0, got "
                              f"{tuple(action_noise.shape)} and {tuple(noise.shape)}")
         log_norm = L.diagonal(dim1=-2, dim2=-1).abs().log().sum(-1) + 0.5 * L.shape[-1] * math.log(2 * math.pi)
-        args = (x0, action_noise, noise, K, L, self.dynamics, self.Q, self.R, log_norm, self.discount, self.tau)
+        matrices, eager = (self.dynamics, self.Q, self.R), rollout_sums
+        if self.systems is not None:
+            batch = torch.broadcast_shapes(x0.shape[:-1], action_noise.shape[1:-1], K.shape[:-2], L.shape[:-2])
+            matrices, eager = self._per_system(matrices, batch, systems), rollout_sums_fused
+        args = (x0, action_noise, noise, K, L, *matrices, log_norm, self.discount, self.tau, states)
         if self._compiled is None:
-            return rollout_sums(*args)
+            return eager(*args)
         first = self.compile_seconds is None
         start = time.perf_counter()
         try:
@@ -252,17 +283,29 @@ class RolloutKernel:
                 raise
             self._compiled, self.backend = None, "eager"
             self.compile_error = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
-            return rollout_sums(*args)
+            return eager(*args)
         if first:
             self.compile_seconds = time.perf_counter() - start
         return out
+
+    def _per_system(self, matrices: tuple, batch: torch.Size, systems: torch.Tensor | None) -> tuple:
+        """The stacked matrices [S, k, c] (rows ``systems``) as [S, 1, …, 1, k, c] against the batch dims."""
+        if systems is not None:
+            matrices = tuple(M[systems] for M in matrices)
+        if len(batch) == 0 or batch[0] != matrices[0].shape[0]:
+            raise ValueError(f"a kernel of {self.systems} systems needs batch dim 0 to hold one system each "
+                             f"({matrices[0].shape[0]}), got batch dims {tuple(batch)}")
+        return tuple(M.view(M.shape[0], *(1,) * (len(batch) - 1), *M.shape[1:]) for M in matrices)
 
     def columns(self, x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
                 L: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(f̂, S, W, E) in the batch-last layout (:func:`columns_function`): x0 [m, *b], ε [l, n, *b],
         noise [l, d, *b], K [n, m] or [n, m, *b], L [n, n] or [n, n, *b]; f̂ [*b], S [m, m, *b], W [n, m, *b],
         E [n, n, *b].  For small systems with large batches (one vectorised loop when compiled);
-        compiled under the same rule as :meth:`__call__` (eager when compile=False or when it fails)."""
+        compiled under the same rule as :meth:`__call__` (eager when compile=False or when it fails);
+        for a kernel of one system."""
+        if self.systems is not None:
+            raise ValueError("RolloutKernel.columns needs a kernel of one system (its matrices are constants)")
         if action_noise.shape[0] != self.horizon or noise.shape[0] != self.horizon:
             raise ValueError(f"action_noise and noise must have horizon={self.horizon} as dim 0, got "
                              f"{tuple(action_noise.shape)} and {tuple(noise.shape)}")
