@@ -10,13 +10,16 @@ machine's load falls on all alike:
 - ``ray ×W``: ``run_sweep(executor="ray", workers=W)`` on a local Ray with 2 CPUs started once
   before the rounds (its start-up is reported apart; its workers are warm after round 1).
 
-Prints a markdown table with the best wall of the rounds, the throughput (cells/s), the speed-up of
-2 workers over 1, and each executor's overhead per cell with 1 worker: (sweep wall − the cells'
-own ``wall_s`` summed)/16, the time a cell costs beyond its training (start-up, scheduling,
-transfer, writing the row), and the cells' own mean ``wall_s`` (it grows with 2 workers when
-the second core is not free).  Targets: 2 workers ≥ 1.7× the throughput of 1 for cells of ≥ 2 s;
-Ray overhead ≤ 0.2 s per cell.  On a shared 2-core machine the second core is often busy with
-other work, and then no executor reaches 2×: the ``serial`` row shows how loaded it was.
+Prints a markdown table with the best wall of the rounds, the executor's start-up inside it
+(``startup_s`` of the sweep's summary: the process pool starting its workers, each importing torch,
+TorchRL and torch_lq; a local ``ray.init`` happens once, outside), the throughput with and without
+that fixed start-up (cells/s; a large grid pays the start-up once, so the second is its throughput),
+the speed-up of 2 workers over 1 by both, each executor's overhead per cell with 1 worker (sweep wall −
+start-up − the cells' own ``wall_s`` summed)/16 (scheduling, transfer, writing the row), and the cells'
+own mean ``wall_s`` (it grows with 2 workers when the second core is not free).  Targets: 2 workers ≥
+1.7× the throughput of 1 for cells of ≥ 2 s; Ray overhead ≤ 0.2 s per cell.  On a shared 2-core
+machine the second core is often busy with other work, and then no executor reaches 2×: the
+``serial`` row shows how loaded it was.
 
 Usage: ``python benchmarks/bench_sweep.py [--budget 1200000] [--cells 16] [--repeats 2]``
 """
@@ -42,14 +45,14 @@ def make_grid(directory: Path, cells: int, budget: int):
     return load_grid(path)
 
 
-def timed_sweep(grid, directory: Path, **kwargs) -> tuple[float, float]:
-    """(wall of the sweep, the sum of its cells' own wall_s)."""
+def timed_sweep(grid, directory: Path, **kwargs) -> tuple[float, float, float]:
+    """(wall of the sweep, the sum of its cells' own wall_s, the executor's start-up inside the wall)."""
     start = time.perf_counter()
     summary = run_sweep(grid, directory, **kwargs)
     wall = time.perf_counter() - start
     if summary["failed_total"] or summary["done"] != len(grid.cells):
         raise RuntimeError(f"the benchmark sweep did not run every cell cleanly: {summary}")
-    return wall, sum(float(row["wall_s"]) for row in read_results(directory / "results.csv"))
+    return wall, sum(float(row["wall_s"]) for row in read_results(directory / "results.csv")), summary["startup_s"]
 
 
 def main() -> None:
@@ -72,7 +75,7 @@ def main() -> None:
             start = time.perf_counter()
             for cell in grid.cells:
                 run_cell(cell, grid.systems[cell.system])
-            walls.setdefault("serial", []).append((time.perf_counter() - start, 0.0))
+            walls.setdefault("serial", []).append((time.perf_counter() - start, 0.0, 0.0))
             for kind, workers in CONFIGS:
                 walls.setdefault((kind, workers), []).append(
                     timed_sweep(grid, tmp / f"{kind}{workers}-{round_}", executor=kind, workers=workers))
@@ -83,17 +86,22 @@ def main() -> None:
     serial = best["serial"][0]
     print(f"{n} cells (paper, sbrpg, budget {args.budget}), best of {args.repeats} rounds; serial in this "
           f"process: {serial:.2f} s ({serial / n:.2f} s/cell); local ray.init: {ray_start:.2f} s\n")
-    print("| executor | workers | wall s | cells/s | speed-up 2 vs 1 | overhead per cell (1 worker) | s per cell inside |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    print(f"| serial (in process) | 1 | {serial:.2f} | {n / serial:.2f} | | | {serial / n:.2f} |")
+    print("| executor | workers | wall s | start-up s | cells/s | cells/s after start-up | speed-up 2 vs 1 "
+          "(with / after start-up) | overhead per cell (1 worker) | s per cell inside |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| serial (in process) | 1 | {serial:.2f} | | {n / serial:.2f} | | | | {serial / n:.2f} |")
     for kind, workers in CONFIGS:
-        wall, cells = best[kind, workers]
-        ratio = f"{best[kind, 1][0] / wall:.2f}×" if workers == 2 else ""
-        overhead = f"{(wall - cells) / n:.3f} s" if workers == 1 else ""
-        print(f"| {kind} | {workers} | {wall:.2f} | {n / wall:.2f} | {ratio} | {overhead} | {cells / n:.2f} |")
+        wall, cells, startup = best[kind, workers]
+        ratio = ""
+        if workers == 2:
+            one_wall, _, one_startup = best[kind, 1]
+            ratio = f"{one_wall / wall:.2f}× / {(one_wall - one_startup) / (wall - startup):.2f}×"
+        overhead = f"{(wall - startup - cells) / n:.3f} s" if workers == 1 else ""
+        print(f"| {kind} | {workers} | {wall:.2f} | {startup:.2f} | {n / wall:.2f} | {n / (wall - startup):.2f} | "
+              f"{ratio} | {overhead} | {cells / n:.2f} |")
     print("\n(s per cell inside: the cells' own wall_s; if it grows with 2 workers, the second core was busy)")
     print("\nall rounds (wall s): " + "; ".join(f"{k if isinstance(k, str) else '%s×%d' % k}: "
-                                              + ", ".join(f"{w:.1f}" for w, _ in v) for k, v in walls.items()))
+                                              + ", ".join(f"{w:.1f}" for w, _, _ in v) for k, v in walls.items()))
 
 
 if __name__ == "__main__":

@@ -130,8 +130,9 @@ class TestGrid:
 class TestSweep:
     def test_process_sweep_records_every_cell(self, process_sweep):
         grid, out, summary = process_sweep
-        assert summary | dict(wall_s=0) == dict(cells=10, done=10, failed=0, skipped=0, failed_total=0, wall_s=0,
-                                                results=str(out / "results.csv"))
+        assert summary | dict(wall_s=0, startup_s=0) == dict(cells=10, done=10, failed=0, skipped=0, failed_total=0,
+                                                              wall_s=0, startup_s=0, results=str(out / "results.csv"))
+        assert 0 < summary["startup_s"] < summary["wall_s"]  # both workers started (and imported) before any cell
         rows = rows_by_key(out / "results.csv")
         assert set(rows) == {cell.key for cell in grid.cells}
         for row in rows.values():
@@ -156,7 +157,7 @@ class TestSweep:
         grid, out, _ = process_sweep
         before = (out / "results.csv").read_bytes()
         summary = run_sweep(grid, out, executor="process", workers=2)
-        assert (summary["done"], summary["failed"], summary["skipped"]) == (0, 0, 10)
+        assert (summary["done"], summary["failed"], summary["skipped"], summary["startup_s"]) == (0, 0, 10, 0)
         assert (out / "results.csv").read_bytes() == before
 
     def test_ray_gives_the_same_rows_and_a_rerun_runs_exactly_the_deleted_ones(self, process_sweep, local_ray,
@@ -194,8 +195,10 @@ class TestSweep:
         assert run_cli("sweep", str(grid), "--out", str(out), "--executor", "ray", "--json") == 3  # still failed
         assert json.loads(capsys.readouterr().out)["skipped"] == 2
         assert run_cli("sweep", str(grid), "--out", str(out), "--executor", "ray", "--json", "--retry-failed") == 3
-        assert json.loads(capsys.readouterr().out) | dict(wall_s=0) == dict(
-            cells=2, done=0, failed=1, skipped=1, failed_total=1, wall_s=0, results=str(out / "results.csv"))
+        summary = json.loads(capsys.readouterr().out)
+        assert summary["startup_s"] < 1  # the Ray of the fixture was already running: nothing to start
+        assert summary | dict(wall_s=0, startup_s=0) == dict(cells=2, done=0, failed=1, skipped=1, failed_total=1,
+                                                              wall_s=0, startup_s=0, results=str(out / "results.csv"))
         assert len(read_results(out / "results.csv")) == 2
 
     def test_sigint_loses_no_finished_row_and_the_rerun_completes(self, local_ray, tmp_path, process_sweep):

@@ -78,19 +78,34 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _ready() -> int:
+    """A no-op task: unpickling it imports this module (torch, TorchRL, the trainers) in the worker."""
+    return os.getpid()
+
+
 class ProcessExecutor:
     """``workers`` local processes (``concurrent.futures``, "spawn" context: torch is not fork-safe).
 
-    A process starts once (importing torch: about a second) and runs many cells.
+    The workers are started on entry and the block waits until each has imported torch_lq (3–5 s
+    on one core, in parallel across workers); ``startup_s`` records that wait, so a sweep's wall
+    splits into a fixed start-up and the cells.  A process then runs many cells.
     """
 
     def __init__(self, workers: int):
         self.workers = workers
+        self.startup_s = 0.0
         self._pool: futures.ProcessPoolExecutor | None = None
 
     def __enter__(self) -> "ProcessExecutor":
+        start = time.perf_counter()
         self._pool = futures.ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
                                                  initializer=_ignore_sigint)
+        try:
+            futures.wait([self._pool.submit(_ready) for _ in range(self.workers)])
+        except BaseException:  # Ctrl-C while the workers start
+            self.__exit__(KeyboardInterrupt, None, None)
+            raise
+        self.startup_s = time.perf_counter() - start
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -123,15 +138,20 @@ class RayExecutor:
     def __init__(self, workers: int | None, address: str | None = None):
         _import_ray()
         self.workers, self.address = workers, address
+        self.startup_s = 0.0
         self._started = False
         self._pending: list = []
 
     def __enter__(self) -> "RayExecutor":
+        """Connects (or starts a local Ray: ``startup_s`` is its time; Ray starts workers lazily, so the
+        first cells on a fresh worker also pay its import of torch_lq)."""
         ray = _import_ray()
+        start = time.perf_counter()
         if not ray.is_initialized():
             kwargs = dict(address=self.address) if self.address else dict(num_cpus=self.workers or default_workers())
             ray.init(**kwargs, include_dashboard=False, log_to_driver=False, configure_logging=False)
             self._started = True
+        self.startup_s = time.perf_counter() - start
         self._remote = ray.remote(num_cpus=1)(run_cell)
         return self
 

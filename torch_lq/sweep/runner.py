@@ -34,7 +34,8 @@ def run_sweep(grid: Grid, out: str | Path, *, executor: str = "process", workers
 
     Returns:
         ``cells`` (in the grid), ``done`` and ``failed`` (run now), ``skipped`` (recorded before),
-        ``failed_total`` (cells of the grid whose row says failed), ``wall_s`` and ``results`` (the path).
+        ``failed_total`` (cells of the grid whose row says failed), ``wall_s``, ``startup_s`` (the part of
+        ``wall_s`` spent starting the executor's workers; 0 when no cell ran) and ``results`` (the path).
     """
     start = time.perf_counter()
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -55,7 +56,8 @@ def run_sweep(grid: Grid, out: str | Path, *, executor: str = "process", workers
                     bar.update()
         failed_total = sum(results.rows[cell.key]["status"] != "ok" for cell in grid.cells)
     return dict(cells=len(grid.cells), done=done, failed=failed, skipped=len(grid.cells) - len(todo),
-                failed_total=failed_total, wall_s=time.perf_counter() - start, results=str(results.path))
+                failed_total=failed_total, wall_s=time.perf_counter() - start, startup_s=pool.startup_s,
+                results=str(results.path))
 
 
 @contextlib.contextmanager
