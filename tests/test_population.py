@@ -1,21 +1,24 @@
 """Population SB-RPG (torch_lq.trainers.population): the same algorithm as the single-learner trainer,
-learners independent bit for bit, per-learner budgets, refusals, CUDA."""
+learners independent bit for bit, per-learner budgets and systems, refusals, CUDA."""
 import statistics
 
 import pytest
 import torch
 
+from torch_lq import exact
+from torch_lq.collectors.compiled import RolloutKernel
+from torch_lq.system import LQSystem
 from torch_lq.trainers.population import PopulationSBRPGTrainer, train_population
 from torch_lq.trainers.sbrpg import SBRPGTrainer, train_sbrpg
 
 
 def test_learners_behave_like_the_single_learner_trainer(paper_system):
     """Over 8 seeds at 2e5 steps, the median final error of the population's learners is within a factor
-    of 2 of the single-learner trainer's with the same estimator (noise control variates: the population
-    does not implement the pathwise ones)."""
+    of 2 of the single-learner trainer's, both with their defaults (the same: pathwise control variates,
+    orthogonal blocks)."""
     seeds = list(range(8))
     population = train_population(paper_system, budget=200_000, seeds=seeds)
-    single = [train_sbrpg(paper_system, budget=200_000, seed=seed, control_variates="noise") for seed in seeds]
+    single = [train_sbrpg(paper_system, budget=200_000, seed=seed) for seed in seeds]
     med_pop = statistics.median(r.relative_error for r in population)
     med_single = statistics.median(r.relative_error for r in single)
     assert 0.5 < med_pop / med_single < 2, (med_pop, med_single)
@@ -23,22 +26,28 @@ def test_learners_behave_like_the_single_learner_trainer(paper_system):
 
 
 @pytest.mark.parametrize("which", ["paper", "random"])
-@pytest.mark.parametrize("control_variates", ["noise", "none"])
+@pytest.mark.parametrize("control_variates", ["pathwise", "noise", "none"])
 def test_estimates_equal_sbrpg_loss_on_the_same_batch(which, control_variates, paper_system, random_system):
-    """The population's estimator on a batch of PerturbedRolloutCollector equals SBRPGLoss's on it."""
+    """The population's estimator on a batch of PerturbedRolloutCollector equals SBRPGLoss's on it (for the
+    pathwise control variates: two consecutive batches, so that the second uses the first's fit)."""
     system = paper_system if which == "paper" else random_system
     M = 100
     single = SBRPGTrainer(system, budget=10 ** 7, seed=0, rollouts=M, control_variates=control_variates)
-    batch = single._next_batch()
-    want = single.loss(batch)
     population = PopulationSBRPGTrainer(system, seeds=[0], budget=10 ** 7, rollouts=M,
                                         control_variates=control_variates)
     blocks = lambda v: v.reshape(4, M, *v.shape[1:])[None]                   # noqa: E731
-    sums = [blocks(batch[key].sum(dim)) for key, dim in (("discounted_cost", -1), ("discounted_state_moment", -3),
-                                                         ("discounted_noise_state", -3),
-                                                         ("discounted_noise_moment", -3))]
-    U, V = batch["perturbation", "K"][:M, 0][None], batch["perturbation", "L"][2 * M:3 * M, 0][None]
-    got = population.estimate(*sums, U, V)
+    for _ in range(2 if control_variates == "pathwise" else 1):
+        batch = single._next_batch()
+        want = single.loss(batch)
+        sums = [blocks(batch[key].sum(dim)) for key, dim in
+                (("discounted_cost", -1), ("discounted_state_moment", -3), ("discounted_noise_state", -3),
+                 ("discounted_noise_moment", -3))]
+        U, V = batch["perturbation", "K"][:M, 0][None], batch["perturbation", "L"][2 * M:3 * M, 0][None]
+        extra = {}
+        if control_variates == "pathwise":                   # x_0 … x_l [l + 1, 1, 4, M, m], ε [l, 1, 4, M, n]
+            x = torch.cat([batch["observation"], batch["next", "observation"][:, -1:]], 1)
+            extra = dict(trajectory=blocks(x).movedim(-2, 0), action_noise=blocks(batch["action_noise"]).movedim(-2, 0))
+        got = population.estimate(*sums, U, V, **extra)
     direction = torch.linalg.solve(want["state_covariance"], want["grad_K"].mT).mT
     tol = dict(rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(got.grad_Sigma[0], want["grad_Sigma"], **tol)
@@ -123,12 +132,86 @@ def test_refusals(paper_system):
         PopulationSBRPGTrainer(paper_system, seeds=[0, 1], lr_K=[0.5], budget=100_000)
     with pytest.raises(ValueError, match="lr_Sigma"):
         PopulationSBRPGTrainer(paper_system, seeds=[0, 1], lr_Sigma=[0.5, -1.0], budget=100_000)
-    with pytest.raises(ValueError, match="pathwise"):
-        PopulationSBRPGTrainer(paper_system, seeds=[0], control_variates="pathwise", budget=100_000)
+    with pytest.raises(ValueError, match="control_variates='noise' needs estimator='two_point'"):
+        PopulationSBRPGTrainer(paper_system, seeds=[0], estimator="one_point", control_variates="noise",
+                               budget=100_000)
     with pytest.raises(TypeError, match="bogus"):
         PopulationSBRPGTrainer(paper_system, seeds=[0], bogus=1, budget=100_000)
     with pytest.raises(ValueError, match="below one batch"):
         PopulationSBRPGTrainer(paper_system, seeds=[0], budget=100)
+
+
+def _systems():
+    """Three systems of the paper's shapes that differ in A, the noise and Q (γ, τ shared)."""
+    base = LQSystem.paper()
+    return [base, base.replace(A=0.9 * base.A, C=0.5 * base.C), base.replace(Q=3.0 * base.Q, D=0.8 * base.D)]
+
+
+def test_kernel_of_several_systems_equals_each_systems_kernel():
+    """The stacked kernel rolls out element s of batch dim 0 with system s (and the ``systems`` indices
+    pick rows): equal to the one-system kernel on the same draws, trajectory included."""
+    systems, g = _systems(), torch.Generator().manual_seed(0)
+    l, M, D = 6, 50, torch.float64
+    stacked = RolloutKernel(systems, horizon=l, gamma=0.5, tau=0.1, compile=False)
+    x0 = torch.randn(3, 1, M, 1, generator=g, dtype=D)
+    eps, noise = torch.randn(l, 3, 1, M, 3, generator=g, dtype=D), torch.randn(l, 3, 1, M, 4, generator=g, dtype=D)
+    K = 0.1 * torch.randn(3, 2, M, 3, 1, generator=g, dtype=D)
+    L = torch.linalg.cholesky(torch.eye(3, dtype=D) * 0.5).expand(3, 2, M, 3, 3)
+    both = stacked(x0, eps, noise, K, L, states=True)                     # (f̂, S, W, E, x_0 … x_l)
+    rows = lambda out, s: [v[s] for v in out[:4]] + [out[4][:, s]]          # noqa: E731
+    for s, system in enumerate(systems):
+        one = RolloutKernel(system, horizon=l, gamma=0.5, tau=0.1, compile=False)(
+            x0[s], eps[:, s], noise[:, s], K[s], L[s], states=True)
+        for got, want in zip(rows(both, s), one):
+            torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    idx = torch.tensor([2, 0])
+    picked = stacked(x0[idx], eps[:, idx], noise[:, idx], K[idx], L[idx], systems=idx, states=True)
+    for k, s in enumerate(idx.tolist()):
+        for got, want in zip(rows(picked, k), rows(both, s)):
+            assert torch.equal(got, want)
+    with pytest.raises(ValueError, match="batch dim 0 to hold one system each"):
+        stacked(x0[:2], eps[:, :2], noise[:, :2], K[:2], L[:2])
+    with pytest.raises(ValueError, match="columns needs a kernel of one system"):
+        stacked.columns(x0[0, 0].mT, eps[:, 0, 0].mT, noise[:, 0, 0].mT, K[0, 0, 0], L[0, 0, 0])
+
+
+def test_learner_on_its_own_system_equals_the_population_of_that_system_alone():
+    """Learner i of a population with one system per learner ends (K, Σ, env steps, history) bit for bit as
+    the population of system i alone with seed i: its numbers do not depend on the others' systems."""
+    systems = _systems()
+    common = dict(budget=60_000, rollouts=20, history_every=5)
+    together = train_population(systems, seeds=[0, 1, 2], **common)
+    for i in (0, 2):
+        alone = train_population([systems[i]], seeds=[i], **common)[0]
+        assert torch.equal(together[i].K, alone.K) and torch.equal(together[i].Sigma, alone.Sigma)
+        assert together[i].env_steps == alone.env_steps and together[i].history == alone.history
+        assert together[i].optimum.cost == alone.optimum.cost
+    # the systems differ, so do the learners' optima and results
+    assert len({r.optimum.cost for r in together}) == 3 and all(r.admissible for r in together)
+    assert max(r.relative_error for r in together) < together[0].history[0]["rel_error"]
+
+
+def test_per_learner_systems_agree_with_the_shared_system_to_rounding(paper_system):
+    """A population of [system] (stacked matrices, broadcast sums) and of system (matrix products): the same
+    draws, so their first estimates agree to rounding."""
+    stacked = PopulationSBRPGTrainer([paper_system], seeds=[3], budget=100_000)
+    shared = PopulationSBRPGTrainer(paper_system, seeds=[3], budget=100_000)
+    a, b = stacked._estimates([True]), shared._estimates([True])
+    for name in ("cost", "direction_K", "grad_Sigma", "curvature"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=1e-10, atol=1e-12)
+
+
+def test_per_learner_system_refusals(paper_system, random_system):
+    with pytest.raises(ValueError, match="one per learner \\(2\\), got 3 systems"):
+        PopulationSBRPGTrainer(_systems(), seeds=[0, 1], budget=100_000)
+    with pytest.raises(ValueError, match="system\\[1\\] has gamma=0.9"):
+        PopulationSBRPGTrainer([paper_system, paper_system.replace(gamma=0.9)], seeds=[0, 1], budget=100_000)
+    with pytest.raises(ValueError, match="system\\[1\\] has dimensions"):
+        PopulationSBRPGTrainer([paper_system, random_system], seeds=[0, 1], budget=100_000)
+    with pytest.raises(TypeError, match="list of one LQSystem per learner"):
+        PopulationSBRPGTrainer([paper_system, "paper"], seeds=[0, 1], budget=100_000)
+    with pytest.raises(ValueError, match="one RiccatiSolution per learner"):
+        train_population([paper_system] * 2, seeds=[0, 1], budget=100_000, optimum=exact.solve_riccati(paper_system))
 
 
 @pytest.mark.gpu

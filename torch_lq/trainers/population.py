@@ -1,7 +1,7 @@
 """Many SB-RPG learners in one batch (docs/theory.md §8): :class:`PopulationSBRPGTrainer`.
 
 S independent learners — different seeds and, optionally, different scalar settings ``lr_K``,
-``lr_Sigma``, ``radius`` — advance together: one Python-level iteration rolls out every learner's
+``lr_Sigma``, ``radius`` and different systems of the same shapes — advance together: one Python-level iteration rolls out every learner's
 4M perturbed policies as one tensor batch [S, 4, M] (:class:`~torch_lq.collectors.compiled.RolloutKernel`)
 and updates all of them with vectorised tensor code; there is no Python loop over learners except
 to draw each learner's random numbers from its own generator (so a learner's stream does not
@@ -11,8 +11,9 @@ Each learner runs the algorithm of :class:`~torch_lq.trainers.sbrpg.SBRPGTrainer
 docstring is the specification): the same defaults (read from :data:`~torch_lq.trainers.sbrpg.DEFAULTS`
 and resolved by building one ``SBRPGTrainer`` per distinct setting, which also does every argument
 check), the estimator of :class:`~torch_lq.objectives.sbrpg.SBRPGLoss` (two-point antithetic pairs
-on common random numbers with the cross-fitted noise control variates, or the paper's one-point
-estimate; exact Cholesky or the paper's pull-back), the curvature-normalised or fixed step rule with
+on common random numbers in orthogonal blocks with the pathwise control variates — the same
+:func:`~torch_lq.objectives.pathwise_cv.pathwise_estimates`, one fit per learner — or the noise ones,
+or the paper's one-point estimate; exact Cholesky or the paper's pull-back), the curvature-normalised or fixed step rule with
 the Σ trust region, the polynomial-decay average, the cost test on common random numbers with
 halving retries, the revert on a diverged batch and the divergence stop with its trusted iterate.
 Per learner, as masks: a learner whose cost test rejects a step halves its own scale while the
@@ -21,13 +22,18 @@ frozen and its transitions are no longer counted.  ``env_steps`` is per learner 
 ``budget`` (batches and cost tests, as in the single-learner trainer).
 
 What differs from running :func:`~torch_lq.trainers.sbrpg.train_sbrpg` S times: the random
-numbers are drawn in another layout (so results agree statistically, not bit for bit), the
-``pathwise`` control variates (SBRPGTrainer's default for two_point since issue 15) are not
-implemented: the population uses the noise control variates instead (the earlier default; on the
-paper's system the medians over 8 seeds at 2e5 agree within 2×, on systems with dynamics noise the
-pathwise ones are several times better), and the history holds row 0 and the
-final row (plus every ``history_every``-th iteration), because an exact evaluation per iteration
-per learner would cost more than the training.  On CUDA (``device="cuda"``) every tensor and
+numbers are drawn in another layout (so results agree statistically, not bit for bit), and the
+history holds row 0 and the final row (plus every ``history_every``-th iteration), because an exact
+evaluation per iteration per learner would cost more than the training.  A setting of
+SBRPGTrainer that the population does not implement is refused, never replaced.
+
+Per-learner systems (``system=[...]``, one per learner): the same state, action and noise dimensions,
+γ and τ (so one horizon and one batch); their matrices are stacked and the rollout kernel broadcasts
+them over each learner's rollouts (:class:`~torch_lq.collectors.compiled.RolloutKernel` with a list of
+systems).  Learner i's numbers do not depend on the other learners' systems: they equal, bit for bit,
+those of a population with ``system=[system_i]`` (``tests/test_population.py``); against a shared
+``system=system_i`` they differ by the rounding of the kernel's two formulas (matrix products for one
+system, broadcast sums for several).  On CUDA (``device="cuda"``) every tensor and
 generator lives on the device; the hot loop (the l-step rollout) has no host synchronisation, the
 iteration's bookkeeping a few (the retry loop asks whether any learner still needs a cost test).
 """
@@ -46,6 +52,7 @@ from torch_lq._validation import check_seed
 from torch_lq.collectors.compiled import RolloutKernel
 from torch_lq.collectors.perturbed import crn_blocks, orthogonal_perturbations, sphere_perturbations
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
+from torch_lq.objectives.pathwise_cv import pair_control_variates, pathwise_estimates, trajectory_moments
 from torch_lq.system import LQSystem
 from torch_lq.trainers.common import TrainResult, initial_policy, judge_admissible, progress_row
 from torch_lq.trainers.sbrpg import DEFAULT_BUDGET, DEFAULTS, SBRPGTrainer
@@ -64,6 +71,27 @@ def _per_learner(name: str, value, count: int) -> list:
             raise ValueError(f"{name} must be one value or one per learner ({count}), got {len(value)} values")
         return list(value)
     return [value] * count
+
+
+def _learner_systems(system, count: int) -> list[LQSystem] | None:
+    """None for one system shared by all learners, else the list of one system per learner (checked: the
+    same dimensions, additive noise or not, γ and τ)."""
+    if isinstance(system, LQSystem):
+        return None
+    if not isinstance(system, (list, tuple)) or not all(isinstance(s, LQSystem) for s in system):
+        raise TypeError(f"system must be an LQSystem or a list of one LQSystem per learner, got {system!r}")
+    if len(system) != count:
+        raise ValueError(f"system must be one LQSystem or one per learner ({count}), got {len(system)} systems")
+    def signature(s):                                                     # noqa: E306
+        return dict(dimensions=(s.state_dim, s.action_dim, s.C.shape[0], s.D.shape[0]),
+                    additive_noise=s.W is not None, gamma=s.gamma, tau=s.tau)
+    first = signature(system[0])
+    for i, s in enumerate(system[1:], 1):
+        for what, value in signature(s).items():
+            if value != first[what]:
+                raise ValueError(f"system[{i}] has {what}={value!r}, system[0] {first[what]!r}: the learners' "
+                                 f"systems must share their dimensions (m, n, p, q), additive noise, gamma and tau")
+    return list(system)
 
 
 @dataclass
@@ -105,7 +133,8 @@ class PopulationSBRPGTrainer:
     """S SB-RPG learners stepping in one batch (module docstring).
 
     Args:
-        system: the LQ system (shared by all learners).
+        system: the LQ system shared by all learners, or a list of one system per learner (the same
+            dimensions, additive noise or not, γ and τ; module docstring).
         budget: environment steps per learner (a hard cap, as in SBRPGTrainer).
         seeds: one seed per learner (integers in [0, 2**63)).
         lr_K, lr_Sigma, radius: a value for all learners or a list with one per learner (a radius is r
@@ -120,16 +149,14 @@ class PopulationSBRPGTrainer:
         history_every: also record a history row every this many iterations (None: row 0 and the
             final row only).
         **settings: the other keyword arguments of :class:`~torch_lq.trainers.sbrpg.SBRPGTrainer`
-            (defaults :data:`~torch_lq.trainers.sbrpg.DEFAULTS`, ``orthogonal`` included), except that
-            ``control_variates`` defaults to ``"noise"`` for two_point and ``"pathwise"`` is refused.
+            (defaults :data:`~torch_lq.trainers.sbrpg.DEFAULTS`: ``control_variates="pathwise"`` for two_point
+            and ``orthogonal`` included).
     """
 
-    def __init__(self, system: LQSystem, *, budget: int = DEFAULT_BUDGET, seeds: Sequence[int], lr_K=None,
+    def __init__(self, system: LQSystem | Sequence[LQSystem], *, budget: int = DEFAULT_BUDGET, seeds: Sequence[int], lr_K=None,
                  lr_Sigma=None, radius=None, device=None, dtype: torch.dtype | None = None,
                  compile: bool | None | str = "auto", K0=None,
                  Sigma0=None, history_every: int | None = None, **settings) -> None:
-        if not isinstance(system, LQSystem):
-            raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
         if isinstance(seeds, (int, str)) or not hasattr(seeds, "__len__") or len(seeds) == 0:
             raise ValueError(f"seeds must be a non-empty list of integer seeds, got {seeds!r}")
         self.seeds = [check_seed(f"seeds[{i}]", s) for i, s in enumerate(seeds)]
@@ -137,11 +164,15 @@ class PopulationSBRPGTrainer:
                                           or history_every < 1):
             raise ValueError(f"history_every must be a positive integer or None, got {history_every!r}")
         S = len(self.seeds)
+        self.systems = _learner_systems(system, S)
+        system = self.systems[0] if self.systems else system
+        if not isinstance(system, LQSystem):
+            raise TypeError(f"system must be an LQSystem or a list of one LQSystem per learner, got {system!r}")
         per = {name: _per_learner(name, value, S) for name, value in
                (("lr_K", DEFAULTS["lr_K"] if lr_K is None else lr_K),
                 ("lr_Sigma", DEFAULTS["lr_Sigma"] if lr_Sigma is None else lr_Sigma), ("radius", radius))}
         resolved = self._resolve(system, budget, settings, per)
-        self.settings = resolved[0]
+        self.settings, loss = resolved[0], resolved[2]
         self.device = torch.device(device) if device is not None else system.device
         self.system = system
         sim = system.to(device=self.device, dtype=dtype or system.dtype)
@@ -154,13 +185,17 @@ class PopulationSBRPGTrainer:
         self.probe_frames = 2 * self.P * self.l
         if compile == "auto":
             compile = None if self.device.type == "cuda" else False
-        self.kernel = RolloutKernel(sim, horizon=self.l, gamma=system.gamma, tau=system.tau, compile=compile)
+        learners = None if self.systems is None else [s.to(device=self.device, dtype=self.dtype) for s in self.systems]
+        self.kernel = RolloutKernel(learners or sim, horizon=self.l, gamma=system.gamma, tau=system.tau,
+                                    compile=compile)
         opts = dict(dtype=self.dtype, device=self.device)
         self.lr_K, self.lr_Sigma = (torch.tensor(per[k], **opts) for k in ("lr_K", "lr_Sigma"))
         self._radii = [tuple(r[1]["radius"]) for r in resolved[1]]                 # host copies: no sync per draw
         radii = torch.tensor(self._radii, **opts)                                   # [S, 2]
         self.radius_K, self.radius_L = radii[:, 0], radii[:, 1]
         policy = initial_policy(system, K0, Sigma0)
+        for other in {id(s): s for s in self.systems or []}.values():
+            initial_policy(other, K0, Sigma0)                      # K0 admissible for every learner's system
         self.K = policy.K.detach().to(**opts).expand(S, -1, -1).clone()
         self.L = policy.scale_tril.detach().to(**opts).expand(S, -1, -1).clone()
         self.K_avg, self.Sigma_avg = self.K.clone(), self.L @ self.L.mT
@@ -177,41 +212,38 @@ class PopulationSBRPGTrainer:
         self.curvature = torch.zeros_like(self.Sigma_avg)
         self.has_curvature = zeros(torch.bool)
         self.previous_K, self.previous_L, self.has_previous = self.K.clone(), self.L.clone(), zeros(torch.bool)
+        self.pathwise = None
+        if self.settings["control_variates"] == "pathwise":      # SBRPGLoss's fits, one per learner
+            self.lags = loss.lags
+            self.pathwise = pair_control_variates(*self.K.shape[-2:], lags=loss.lags, forget=loss.pathwise_K.forget,
+                                                  batch_shape=(S,), **opts)
 
     # ------------------------------------------------------------------ construction
     @staticmethod
-    def _resolve(system, budget, settings, per) -> tuple[dict, list]:
+    def _resolve(system, budget, settings, per) -> tuple[dict, list, object]:
         """Check every setting with :class:`SBRPGTrainer` (once per distinct per-learner tuple) and read
-        the resolved values (horizon, radius, probe size, control variates) from its ``settings``."""
+        the resolved values (horizon, radius, probe size, control variates) from its ``settings``; also
+        the first trainer's loss (the pathwise fits' lags and forgetting factors)."""
         unknown = sorted(set(settings) - set(DEFAULTS))
         if unknown:
             raise TypeError(f"PopulationSBRPGTrainer got unexpected keyword argument(s) {unknown}")
-        # SBRPGTrainer's default pathwise control variates are not implemented here: the noise ones instead
-        noise = "noise" if settings.get("estimator", DEFAULTS["estimator"]) == "two_point" else "none"
-        settings = {"control_variates": noise, **settings}
         cache, out = {}, []
         for values in zip(*(per[name] for name in PER_LEARNER)):
             key = repr(values)
             if key not in cache:
-                cache[key] = SBRPGTrainer(system, budget=budget, **dict(zip(PER_LEARNER, values)), **settings).settings
-            out.append((values, cache[key]))
+                cache[key] = SBRPGTrainer(system, budget=budget, **dict(zip(PER_LEARNER, values)), **settings)
+            out.append((values, cache[key].settings))
         base = dict(out[0][1])
-        # SBRPGTrainer.settings keeps bool(control_variates); the mode is read from the argument itself
-        mode = settings["control_variates"]
-        modes = {None: base["estimator"] == "two_point", False: False, True: True, "none": False, "noise": True}
-        if not any(mode is key or (isinstance(mode, str) and mode == key) for key in modes):
-            raise ValueError(f"control_variates={mode!r} is not available in the population trainer (only the "
-                             f"noise control variates, True/'noise', or none, False/'none'); use train_sbrpg for it")
-        base["control_variates"] = modes[mode]
-        if base["control_variates"] and base["estimator"] != "two_point":
-            raise ValueError("control_variates need estimator='two_point' (antithetic pairs on common random numbers)")
+        if base["control_variates"] != "none" and base["estimator"] != "two_point":
+            raise ValueError(f"control_variates={base['control_variates']!r} needs estimator='two_point' "
+                             f"(antithetic pairs on common random numbers)")
         known = {"budget", "rollouts", "horizon", "estimator", "pullback", "radius", "step_rule", "lr_K", "lr_Sigma",
                  "decay", "decay_start", "averaging", "curvature_ema", "probe_rollouts", "max_increase",
                  "max_retries", "control_variates", "orthogonal", "divergence_factor"}
         extra = sorted(set(base) - known)
         if extra:
             raise ValueError(f"SBRPGTrainer has settings the population trainer does not implement: {extra}")
-        return base, out
+        return base, out, next(iter(cache.values())).loss
 
     def _make_generators(self, seed: int) -> tuple[torch.Generator, ...]:
         """Three generators (rollout noise, perturbations, cost tests) derived from ``seed`` as
@@ -229,10 +261,12 @@ class PopulationSBRPGTrainer:
         width = m + l * (n + d)
         opts = dict(dtype=self.dtype, device=self.device)
         zero = torch.zeros(blocks * count, width, **opts)
-        Z = torch.stack([torch.randn(blocks * count, width, generator=gen[which], **opts) if on else zero
-                         for on, gen in zip(mask, self._generators) if on or not only])
+        rows = [s for s, on in enumerate(mask) if on or not only]
+        Z = torch.stack([torch.randn(blocks * count, width, generator=self._generators[s][which], **opts) if mask[s]
+                         else zero for s in rows])
         Z = Z.view(Z.shape[0], blocks, count, width)
-        x0 = Z[..., :m] @ self.kernel.initial_factor.mT
+        factor = self.kernel.initial_factor                                 # [m, m], or [S, m, m] per learner
+        x0 = Z[..., :m] @ (factor if self.systems is None else factor[rows].unsqueeze(1)).mT
         eps = Z[..., m:m + l * n].unflatten(-1, (l, n)).movedim(-2, 0)
         noise = Z[..., m + l * n:].unflatten(-1, (l, d)).movedim(-2, 0)
         return x0, eps, noise
@@ -261,20 +295,27 @@ class PopulationSBRPGTrainer:
         dK = torch.stack([U, -U, zK, zK] if two else [U, zK], 1)
         dL = torch.stack([zL, zL, V, -V] if two else [zL, V], 1)
         x0, eps, noise = self._noise(active, self.M, 1 if two else 2, 0)
-        f, S_i, W, E = self.kernel(x0, eps, noise, self.K[:, None, None] + dK, self.L[:, None, None] + dL)
-        return self.estimate(f, S_i, W, E, U, V)
+        pathwise = self.pathwise is not None
+        out = self.kernel(x0, eps, noise, self.K[:, None, None] + dK, self.L[:, None, None] + dL, states=pathwise)
+        extra = dict(trajectory=out[4], action_noise=eps, update=torch.tensor(active, device=self.device)) \
+            if pathwise else {}
+        return self.estimate(*out[:4], U, V, **extra)
 
-    def estimate(self, f, S_i, W, E, U, V) -> _Estimates:
+    def estimate(self, f, S_i, W, E, U, V, *, trajectory=None, action_noise=None, update=None) -> _Estimates:
         """The estimates from one batch's rollout sums f̂ [S, blocks, M], S_i, W, E [S, blocks, M, ·, ·]
-        and perturbations U [S, M, n, m], V [S, M, n, n] (SBRPGLoss's formulas, per learner)."""
+        and perturbations U [S, M, n, m], V [S, M, n, n] (SBRPGLoss's formulas, per learner).  The pathwise
+        control variates also take the trajectories x_0 … x_l [l + 1, S, 4, M, m], the policy noise
+        ε [l, S, 1 or 4, M, n] and the learners whose fits take this batch (``update`` [S], default all)."""
         n, m = self.K.shape[-2], self.K.shape[-1]
         two = self.blocks == 4
         d_K, d_L = n * m, n * (n + 1) // 2
         finite = torch.isfinite(f).all(-1).all(-1) & torch.isfinite(S_i).flatten(1).all(-1)
         f = torch.where(finite[:, None, None], f, 0.0)
-        if two:
+        if self.pathwise is not None:
+            finite, (grad_K, grad_L) = self._pathwise(finite, f, U, V, trajectory, action_noise, update)
+        elif two:
             diff_K, diff_L = f[:, 0] - f[:, 1], f[:, 2] - f[:, 3]
-            if self.settings["control_variates"]:
+            if self.settings["control_variates"] == "noise":
                 W, E = (torch.where(finite.view(-1, 1, 1, 1, 1), v, 0.0) for v in (W, E))
                 z_K = (U @ (W[:, 0] + W[:, 1]).mT).flatten(-2)
                 z_L = torch.cat([(V @ E[:, 2]).flatten(-2), (V @ (W[:, 2] + W[:, 3])).flatten(-2)], dim=-1)
@@ -282,6 +323,26 @@ class PopulationSBRPGTrainer:
             grad_K, grad_L = _mean_direction(diff_K, U, d_K) / 2, _mean_direction(diff_L, V, d_L) / 2
         else:
             grad_K, grad_L = _mean_direction(f[:, 0], U, d_K), _mean_direction(f[:, 1], V, d_L)
+        return self._finish_estimates(finite, f, S_i, grad_K, grad_L)
+
+    def _pathwise(self, finite, f, U, V, trajectory, action_noise, update) -> tuple[torch.Tensor, tuple]:
+        """(usable [S], (ĝ_K, ĝ_L)) by :func:`~torch_lq.objectives.pathwise_cv.pathwise_estimates` on every
+        learner's moments (:func:`~torch_lq.objectives.pathwise_cv.trajectory_moments`, as SBRPGLoss); a learner
+        whose rollouts or moments are not finite, or that is not in ``update``, leaves its fit unchanged."""
+        x = trajectory.movedim(0, -2)                                             # [S, 4, M, l + 1, m]
+        x, x_next = x[..., :-1, :], x[..., 1:, :]
+        eps = action_noise.movedim(0, -2).expand(*x.shape[:-1], action_noise.shape[-1])
+        mom = trajectory_moments(x, eps, x_next, gamma=self.system.gamma, lags=self.lags)
+        for value in mom.values():
+            finite = finite & torch.isfinite(value).flatten(1).all(-1)
+        mom = {k: torch.where(finite.view(-1, 1, 1, 1, 1), v, 0.0).movedim(1, 0) for k, v in mom.items()}
+        use = finite if update is None else finite & update
+        (grad_K, _), (grad_L, _) = pathwise_estimates(*self.pathwise, f.movedim(1, 0), U, V, mom, update=use)
+        return finite, (grad_K, grad_L)
+
+    def _finish_estimates(self, finite, f, S_i, grad_K, grad_L) -> _Estimates:
+        """Ĝ (the pull-back), Ŝ⁻¹-direction, M̂ and the cost from the gradient estimates (SBRPGLoss's, per learner)."""
+        m = self.K.shape[-1]
         if self.settings["pullback"] == "cholesky":
             G = sigma_gradient(self.L, grad_L)
         else:
@@ -422,7 +483,7 @@ class PopulationSBRPGTrainer:
         x0, eps, noise = self._noise(mask, self.P, 1, 2, only=True)
         K = torch.stack([K_old[idx], K_new[idx]], 1)[:, :, None]
         L = torch.stack([L_old[idx], L_new[idx]], 1)[:, :, None]
-        f = self.kernel(x0, eps, noise, K, L)[0]
+        f = self.kernel(x0, eps, noise, K, L, systems=None if self.systems is None else idx)[0]
         increase = (f[:, 1] - f[:, 0]).mean(-1)
         passed = torch.isfinite(increase) & (increase <= self.settings["max_increase"] * f[:, 0].abs().mean(-1))
         return torch.zeros_like(test).index_put_((idx,), passed)
@@ -445,20 +506,44 @@ class PopulationSBRPGTrainer:
         use = (self.stopped & torch.isfinite(self.trusted_cost))[:, None, None]
         return torch.where(use, self.trusted_K, K).clone(), torch.where(use, self.trusted_Sigma, Sigma).clone()
 
-    def rows(self, optimum: exact.RiccatiSolution) -> list[dict]:
+    def learner_systems(self) -> list[LQSystem]:
+        """Each learner's system (the shared one S times, or the per-learner list)."""
+        return self.systems or [self.system] * self.S
+
+    def optima(self, optimum: exact.RiccatiSolution | Sequence | None = None) -> list[exact.RiccatiSolution]:
+        """Each learner's Riccati optimum: ``optimum`` (one, or one per learner) or solved, once per system."""
+        systems = self.learner_systems()
+        if optimum is None:
+            solved: dict[int, exact.RiccatiSolution] = {}
+            for system in systems:
+                if id(system) not in solved:
+                    solved[id(system)] = exact.solve_riccati(system)
+            return [solved[id(system)] for system in systems]
+        if isinstance(optimum, exact.RiccatiSolution):
+            if self.systems is not None:
+                raise ValueError("optimum must be one RiccatiSolution per learner when each has its own system")
+            return [optimum] * self.S
+        optimum = list(optimum)
+        if len(optimum) != self.S:
+            raise ValueError(f"optimum must be one RiccatiSolution or one per learner ({self.S}), got {len(optimum)}")
+        return optimum
+
+    def rows(self, optima: Sequence[exact.RiccatiSolution]) -> list[dict]:
         """One history row per learner for its returned policy (exact evaluation on the CPU, float64)."""
         K, Sigma = (v.to(device=self.system.device, dtype=self.system.dtype) for v in self.returned_parameters())
         iterations, steps = self.iteration.tolist(), self.env_steps.tolist()
-        return [progress_row(self.system, optimum, K[s], Sigma[s], iteration=iterations[s], env_steps=steps[s])
-                for s in range(self.S)]
+        return [progress_row(system, optimum, K[s], Sigma[s], iteration=iterations[s], env_steps=steps[s])
+                for s, (system, optimum) in enumerate(zip(self.learner_systems(), optima))]
 
 
-def train_population(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seeds: Sequence[int], progress: bool = False,
-                     optimum: exact.RiccatiSolution | None = None, **settings) -> list[TrainResult]:
+def train_population(system: LQSystem | Sequence[LQSystem], *, budget: int = DEFAULT_BUDGET, seeds: Sequence[int],
+                     progress: bool = False, optimum: exact.RiccatiSolution | Sequence | None = None,
+                     **settings) -> list[TrainResult]:
     """Train one SB-RPG learner per seed in one batch; one :class:`TrainResult` per learner, in ``seeds`` order.
 
-    ``settings`` are those of :class:`PopulationSBRPGTrainer` (per-learner ``lr_K``/``lr_Sigma``/``radius``,
-    ``device``, ``dtype``, ``compile``, ``history_every``, and SBRPGTrainer's keyword arguments).  Each
+    ``system`` is one system or one per learner; ``optimum`` its Riccati solution, one per learner, or None
+    (solved).  ``settings`` are those of :class:`PopulationSBRPGTrainer` (per-learner ``lr_K``/``lr_Sigma``/
+    ``radius``, ``device``, ``dtype``, ``compile``, ``history_every``, and SBRPGTrainer's keyword arguments).  Each
     result's history has row 0, every ``history_every``-th iteration and the final row; ``wall_s`` is
     the population's wall time (all learners together); ``admissible`` is judged exactly after the run.
 
@@ -470,23 +555,24 @@ def train_population(system: LQSystem, *, budget: int = DEFAULT_BUDGET, seeds: S
     """
     start = time.perf_counter()
     trainer = PopulationSBRPGTrainer(system, budget=budget, seeds=seeds, **settings)
-    optimum = exact.solve_riccati(system) if optimum is None else optimum
-    histories = [[row] for row in trainer.rows(optimum)]
+    optima = trainer.optima(optimum)
+    histories = [[row] for row in trainer.rows(optima)]
     every = trainer.history_every
     bar = tqdm.tqdm(total=trainer.budget, desc=f"sbrpg ×{trainer.S}", unit="step", disable=not progress)
     while trainer.step():
         bar.update(int(trainer.env_steps.max()) - bar.n)
         if every is not None and int(trainer.iteration.max()) % every == 0:
-            for history, row in zip(histories, trainer.rows(optimum)):
+            for history, row in zip(histories, trainer.rows(optima)):
                 if row["iteration"] != history[-1]["iteration"]:
                     history.append(row)
-    for history, row in zip(histories, trainer.rows(optimum)):
+    for history, row in zip(histories, trainer.rows(optima)):
         if row["iteration"] != history[-1]["iteration"]:
             history.append(row)
     bar.close()
     wall = time.perf_counter() - start
-    K, Sigma = (v.to(device=system.device, dtype=system.dtype) for v in trainer.returned_parameters())
+    K, Sigma = (v.to(device=trainer.system.device, dtype=trainer.system.dtype) for v in trainer.returned_parameters())
     steps = trainer.env_steps.tolist()
     return [TrainResult(K=K[s], Sigma=Sigma[s], history=histories[s], env_steps=steps[s], wall_s=wall,
-                        optimum=optimum, stopped=trainer.reasons[s], admissible=judge_admissible(system, K[s], Sigma[s]))
-            for s in range(trainer.S)]
+                        optimum=optima[s], stopped=trainer.reasons[s],
+                        admissible=judge_admissible(system, K[s], Sigma[s]))
+            for s, system in enumerate(trainer.learner_systems())]
