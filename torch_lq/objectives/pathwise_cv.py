@@ -44,7 +44,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
-__all__ = ["trajectory_moments", "PathwiseControlVariate", "pair_control_variates", "pathwise_estimates"]
+__all__ = ["MOMENTS", "K_ROLLOUT_MOMENTS", "L_ROLLOUT_MOMENTS", "trajectory_moments", "PathwiseControlVariate",
+           "pair_control_variates", "pathwise_estimates"]
 
 
 def _lagged(x: torch.Tensor, x_next: torch.Tensor, lags: int) -> torch.Tensor:
@@ -57,28 +58,41 @@ def _lagged(x: torch.Tensor, x_next: torch.Tensor, lags: int) -> torch.Tensor:
     return out
 
 
+#: The moments that the features use from a two-point batch's K-rollouts (K ± U) and from its L-rollouts (L ± V).
+K_ROLLOUT_MOMENTS = ("noise_state", "lead_noise")
+L_ROLLOUT_MOMENTS = ("noise_moment", "state_noise", "lead_state")
+
+#: Every moment :func:`trajectory_moments` computes.
+MOMENTS = ("noise_state", "noise_moment", "state_noise", "lead_state", "lead_noise")
+
+
 def trajectory_moments(x: torch.Tensor, eps: torch.Tensor, x_next: torch.Tensor, *, gamma: float,
-                       lags: int) -> dict[str, torch.Tensor]:
+                       lags: int, names: Sequence[str] = MOMENTS) -> dict[str, torch.Tensor]:
     """The per-rollout discounted moments that the features are made of.
 
     Args:
         x: states x_t [..., l, m]; eps: the policy's noise ε_t [..., l, n]; x_next: x_{t+1} [..., l, m].
         gamma: discount γ.  lags: the number of future states in the costate model.
+        names: the moments to compute (default all, :data:`MOMENTS`).
 
     Returns:
         ``noise_state`` Σγ^t ε_t x_tᵀ [..., n, m], ``noise_moment`` Σγ^t (ε_tε_tᵀ − I) [..., n, n],
         ``state_noise`` Σγ^t x_t ε_tᵀ [..., m, n], ``lead_state`` Σγ^t [x_t; x_{t+1}; …] x_tᵀ
-        [..., (lags+1)m, m] and ``lead_noise`` Σγ^t [x_{t+1}; …] ε_tᵀ [..., lags·m, n].
+        [..., (lags+1)m, m] and ``lead_noise`` Σγ^t [x_{t+1}; …] ε_tᵀ [..., lags·m, n] (those of ``names``).
     """
+    unknown = sorted(set(names) - set(MOMENTS))
+    if unknown:
+        raise ValueError(f"names must be some of {MOMENTS}, got {unknown}")
     l, n = eps.shape[-2:]
     w = gamma ** torch.arange(l, dtype=x.dtype, device=x.device)
-    lead = _lagged(x, x_next, lags)
+    lead = _lagged(x, x_next, lags) if {"lead_state", "lead_noise"} & set(names) else None
     eye = torch.eye(n, dtype=x.dtype, device=x.device)
-    return dict(noise_state=torch.einsum("t,...tn,...tm->...nm", w, eps, x),
-                noise_moment=torch.einsum("t,...tn,...tk->...nk", w, eps, eps) - w.sum() * eye,
-                state_noise=torch.einsum("t,...tm,...tn->...mn", w, x, eps),
-                lead_state=torch.einsum("t,...tp,...tm->...pm", w, torch.cat([x, lead], -1), x),
-                lead_noise=torch.einsum("t,...tp,...tn->...pn", w, lead, eps))
+    formulas = dict(noise_state=lambda: torch.einsum("t,...tn,...tm->...nm", w, eps, x),
+                    noise_moment=lambda: torch.einsum("t,...tn,...tk->...nk", w, eps, eps) - w.sum() * eye,
+                    state_noise=lambda: torch.einsum("t,...tm,...tn->...mn", w, x, eps),
+                    lead_state=lambda: torch.einsum("t,...tp,...tm->...pm", w, torch.cat([x, lead], -1), x),
+                    lead_noise=lambda: torch.einsum("t,...tp,...tn->...pn", w, lead, eps))
+    return {name: formulas[name]() for name in names}
 
 
 def _matvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -128,15 +142,20 @@ class PathwiseControlVariate(nn.Module):
         return torch.cat([(delta @ F0.mT).flatten(-2), (delta @ F1.mT).flatten(-2), delta[..., self.rows, self.cols]], -1)
 
     def _prediction(self, beta: torch.Tensor, F0: torch.Tensor, F1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(Y⁰, Ȳ) [*batch, λ, 2, N, n, k] for coefficients β [*batch, λ, 2, q] and features F [*batch, N, p, k]:
-        Y⁰ = β₀F⁰, Ȳ = β₁F¹ + C (lower triangle for L-pairs)."""
+        """(Y⁰, Ȳ) [*batch, λ, N, n, k] for coefficients β [*batch, λ, 2, q] and features F [*batch, N, p, k]:
+        Y⁰ = β₀F⁰, Ȳ = β₁F¹ + C, the even pairs with fold 0's β, the odd ones with fold 1's.  For L-pairs only
+        the lower triangles are meaningful (δ is lower triangular; :meth:`forward` takes Ȳ's mean's)."""
         n, q0, q1 = self.n, self.n * self.p0, self.n * (self.p0 + self.p1)
         C = beta.new_zeros(*beta.shape[:-1], n, self.k)
         C[..., self.rows, self.cols] = beta[..., q1:]
-        F0, F1 = F0.unsqueeze(-4).unsqueeze(-4), F1.unsqueeze(-4).unsqueeze(-4)           # [*batch, 1, 1, N, p, k]
-        Y0 = torch.einsum("...np,...ipk->...ink", beta[..., :q0].unflatten(-1, (n, self.p0)), F0)
-        Y1 = torch.einsum("...np,...ipk->...ink", beta[..., q0:q1].unflatten(-1, (n, self.p1)), F1) + C.unsqueeze(-3)
-        return (Y0.tril(), Y1.tril()) if self.lower else (Y0, Y1)
+        Y0 = F0.new_empty(*beta.shape[:-2], F0.shape[-3], n, self.k)
+        Y1 = torch.empty_like(Y0)
+        for fold in (0, 1):
+            b, F0f, F1f = beta[..., fold, :], F0[..., fold::2, :, :].unsqueeze(-4), F1[..., fold::2, :, :].unsqueeze(-4)
+            Y0[..., fold::2, :, :] = torch.einsum("...np,...ipk->...ink", b[..., :q0].unflatten(-1, (n, self.p0)), F0f)
+            Y1[..., fold::2, :, :] = torch.einsum("...np,...ipk->...ink", b[..., q0:q1].unflatten(-1, (n, self.p1)),
+                                                  F1f) + C[..., fold, None, :, :]
+        return Y0, Y1
 
     @torch.no_grad()
     def forward(self, h: torch.Tensor, delta: torch.Tensor, F0: torch.Tensor, F1: torch.Tensor, *,
@@ -173,9 +192,7 @@ class PathwiseControlVariate(nn.Module):
             # solve_ex: no host synchronisation, no error on a singular fit (any β keeps the estimate unbiased,
             # a non-finite ratio falls back to the plain one)
             beta = torch.linalg.solve_ex(G + ridge[..., None, None] * eye, b)[0]
-            Y0, Y1 = self._prediction(beta, F0, F1)                                # [*batch, λ, 2, N, n, k]
-            parity, index = torch.arange(N, device=h.device) % 2, torch.arange(N, device=h.device)
-            Y0, Y1 = Y0[..., parity, index, :, :], Y1[..., parity, index, :, :]    # [*batch, λ, N, n, k]
+            Y0, Y1 = self._prediction(beta, F0, F1)                                # [*batch, λ, N, n, k]
             residual = h.unsqueeze(-2) - (delta.unsqueeze(-4) * (Y0 + Y1)).sum((-2, -1))    # [*batch, λ, N]
             ratio = (residual * residual).sum(-1) / (h * h).sum(-1, keepdim=True).clamp_min(torch.finfo(h.dtype).tiny)
             j = ratio.argmin(-1, keepdim=True)                                     # the best λ of each fit
@@ -191,7 +208,8 @@ class PathwiseControlVariate(nn.Module):
         self.moment.copy_(new_moment)
         if N < 2:
             return plain, one.expand(h.shape[:-1])
-        estimate = Y1.mean(-3) + dim * ((residual / sq_norm)[..., None, None] * delta).mean(-3)
+        mean = Y1.mean(-3)
+        estimate = (mean.tril() if self.lower else mean) + dim * ((residual / sq_norm)[..., None, None] * delta).mean(-3)
         used = ratio < 1
         return torch.where(used[..., None, None], estimate, plain), torch.where(used, ratio, one)
 
@@ -207,20 +225,22 @@ def pair_control_variates(n: int, m: int, *, lags: int, forget: Sequence[float] 
 
 
 def pathwise_estimates(cv_K: PathwiseControlVariate, cv_L: PathwiseControlVariate, cost: torch.Tensor,
-                       U: torch.Tensor, V: torch.Tensor, moments: dict[str, torch.Tensor], *,
+                       U: torch.Tensor, V: torch.Tensor, k_moments: dict[str, torch.Tensor],
+                       l_moments: dict[str, torch.Tensor], *,
                        update: torch.Tensor | None = None) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
     """(ĝ_K, ratio), (ĝ_L, ratio) of one two-point batch with the pathwise control variates (module docstring).
 
-    The two-point layout [K+U, K−U, (K, L+V), (K, L−V)] is dim 0 of ``cost`` [4, *batch, N] and of every
-    entry of ``moments`` (:func:`trajectory_moments` of each rollout, [4, *batch, N, ·, ·]); U [*batch, N, n, m]
-    and V [*batch, N, n, n] are the perturbations.  ``*batch`` are the fits' batch dims (none for
+    The two-point layout [K+U, K−U, (K, L+V), (K, L−V)] is dim 0 of ``cost`` [4, *batch, N]; ``k_moments`` are
+    :func:`trajectory_moments` (at least :data:`K_ROLLOUT_MOMENTS`) of the K-rollouts [2, *batch, N, ·, ·],
+    ``l_moments`` (at least :data:`L_ROLLOUT_MOMENTS`) of the L-rollouts; U [*batch, N, n, m] and V [*batch, N,
+    n, n] are the perturbations.  ``*batch`` are the fits' batch dims (none for
     :class:`~torch_lq.objectives.sbrpg.SBRPGLoss`, the learners for the population trainer); ``update`` as in
     :meth:`PathwiseControlVariate.forward`.
     """
-    W, E, XE, SK, SL = (moments[name] for name in ("noise_state", "noise_moment", "state_noise", "lead_state",
-                                                   "lead_noise"))
-    F0_L = torch.cat([E[2] + E[3], XE[2] + XE[3]], dim=-2)
+    W, SL = (k_moments[name] for name in K_ROLLOUT_MOMENTS)
+    E, XE, SK = (l_moments[name] for name in L_ROLLOUT_MOMENTS)
+    F0_L = torch.cat([E[0] + E[1], XE[0] + XE[1]], dim=-2)
     d_K, d_L = U.shape[-2] * U.shape[-1], V.shape[-1] * (V.shape[-1] + 1) // 2
-    est_K = cv_K((cost[0] - cost[1]) / 2, U, W[0] + W[1], (SK[2] + SK[3]) / 2, dim=d_K, update=update)
+    est_K = cv_K((cost[0] - cost[1]) / 2, U, W[0] + W[1], (SK[0] + SK[1]) / 2, dim=d_K, update=update)
     est_L = cv_L((cost[2] - cost[3]) / 2, V, F0_L, (SL[0] + SL[1]) / 2, dim=d_L, update=update)
     return est_K, est_L

@@ -12,7 +12,8 @@ from torch_lq import _validation as V
 from torch_lq.errors import DivergedRolloutError, StaleBatchError
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
 from torch_lq.modules.policy import GaussianLinearPolicy
-from torch_lq.objectives.pathwise_cv import pair_control_variates, pathwise_estimates, trajectory_moments
+from torch_lq.objectives.pathwise_cv import (K_ROLLOUT_MOMENTS, L_ROLLOUT_MOMENTS, pair_control_variates,
+                                             pathwise_estimates, trajectory_moments)
 
 __all__ = ["PULLBACKS", "CONTROL_VARIATES", "SBRPGLoss"]
 
@@ -284,12 +285,14 @@ class SBRPGLoss(LossModule):
 
     def _antithetic_pathwise(self, batch, cost, dK, dL):
         """(ĝ_K, ratio), (ĝ_L, ratio) from the antithetic pairs with the pathwise control variates."""
-        x, eps, x_next = (self._get(batch, name) for name in ("observation", "action_noise", "next_observation"))
-        flat = lambda v: v.flatten(0, -3)                                                      # noqa: E731
-        mom = trajectory_moments(flat(x), flat(eps), flat(x_next), gamma=self.gamma, lags=self.lags)
-        f, dK, dL, *blocked = self._blocks(batch, cost, dK, dL, *mom.values())
+        x, eps, x_next = (self._get(batch, name).flatten(0, -3)
+                          for name in ("observation", "action_noise", "next_observation"))
+        f, dK, dL, x, eps, x_next = self._blocks(batch, cost, dK, dL, x, eps, x_next)
         U, V = self._check_two_point(dK, dL)
-        return pathwise_estimates(self.pathwise_K, self.pathwise_L, f, U, V, dict(zip(mom, blocked)))
+        k_moments, l_moments = (trajectory_moments(x[half], eps[half], x_next[half], gamma=self.gamma, lags=self.lags,
+                                                   names=names)
+                                for half, names in ((slice(0, 2), K_ROLLOUT_MOMENTS), (slice(2, 4), L_ROLLOUT_MOMENTS)))
+        return pathwise_estimates(self.pathwise_K, self.pathwise_L, f, U, V, k_moments, l_moments)
 
     def _antithetic_with_control_variates(self, batch, cost, dK, dL, d_L):
         """(ĝ_K, ratio), (ĝ_L, ratio) from the antithetic pairs with cross-fitted noise control variates."""

@@ -52,7 +52,8 @@ from torch_lq._validation import check_seed
 from torch_lq.collectors.compiled import RolloutKernel
 from torch_lq.collectors.perturbed import crn_blocks, orthogonal_perturbations, sphere_perturbations
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
-from torch_lq.objectives.pathwise_cv import pair_control_variates, pathwise_estimates, trajectory_moments
+from torch_lq.objectives.pathwise_cv import (K_ROLLOUT_MOMENTS, L_ROLLOUT_MOMENTS, pair_control_variates,
+                                             pathwise_estimates, trajectory_moments)
 from torch_lq.system import LQSystem
 from torch_lq.trainers.common import TrainResult, initial_policy, judge_admissible, progress_row
 from torch_lq.trainers.sbrpg import DEFAULT_BUDGET, DEFAULTS, SBRPGTrainer
@@ -166,8 +167,6 @@ class PopulationSBRPGTrainer:
         S = len(self.seeds)
         self.systems = _learner_systems(system, S)
         system = self.systems[0] if self.systems else system
-        if not isinstance(system, LQSystem):
-            raise TypeError(f"system must be an LQSystem or a list of one LQSystem per learner, got {system!r}")
         per = {name: _per_learner(name, value, S) for name, value in
                (("lr_K", DEFAULTS["lr_K"] if lr_K is None else lr_K),
                 ("lr_Sigma", DEFAULTS["lr_Sigma"] if lr_Sigma is None else lr_Sigma), ("radius", radius))}
@@ -194,7 +193,7 @@ class PopulationSBRPGTrainer:
         radii = torch.tensor(self._radii, **opts)                                   # [S, 2]
         self.radius_K, self.radius_L = radii[:, 0], radii[:, 1]
         policy = initial_policy(system, K0, Sigma0)
-        for other in {id(s): s for s in self.systems or []}.values():
+        for other in {id(s): s for s in (self.systems or [])[1:]}.values():
             initial_policy(other, K0, Sigma0)                      # K0 admissible for every learner's system
         self.K = policy.K.detach().to(**opts).expand(S, -1, -1).clone()
         self.L = policy.scale_tril.detach().to(**opts).expand(S, -1, -1).clone()
@@ -329,15 +328,18 @@ class PopulationSBRPGTrainer:
         """(usable [S], (ĝ_K, ĝ_L)) by :func:`~torch_lq.objectives.pathwise_cv.pathwise_estimates` on every
         learner's moments (:func:`~torch_lq.objectives.pathwise_cv.trajectory_moments`, as SBRPGLoss); a learner
         whose rollouts or moments are not finite, or that is not in ``update``, leaves its fit unchanged."""
-        x = trajectory.movedim(0, -2)                                             # [S, 4, M, l + 1, m]
-        x, x_next = x[..., :-1, :], x[..., 1:, :]
-        eps = action_noise.movedim(0, -2).expand(*x.shape[:-1], action_noise.shape[-1])
-        mom = trajectory_moments(x, eps, x_next, gamma=self.system.gamma, lags=self.lags)
-        for value in mom.values():
-            finite = finite & torch.isfinite(value).flatten(1).all(-1)
-        mom = {k: torch.where(finite.view(-1, 1, 1, 1, 1), v, 0.0).movedim(1, 0) for k, v in mom.items()}
+        x = trajectory.permute(2, 1, 3, 0, 4)                                     # [4, S, M, l + 1, m]
+        eps = action_noise.permute(2, 1, 3, 0, 4).expand(4, -1, -1, -1, -1)     # [4, S, M, l, n]
+        moments = [trajectory_moments(x[half, ..., :-1, :], eps[half], x[half, ..., 1:, :], gamma=self.system.gamma,
+                                      lags=self.lags, names=names)
+                   for half, names in ((slice(0, 2), K_ROLLOUT_MOMENTS), (slice(2, 4), L_ROLLOUT_MOMENTS))]
+        for value in (v for mom in moments for v in mom.values()):
+            finite = finite & torch.isfinite(value.transpose(0, 1)).flatten(1).all(-1)
+        keep = finite.view(1, -1, 1, 1, 1)
+        k_moments, l_moments = ({k: torch.where(keep, v, 0.0) for k, v in mom.items()} for mom in moments)
         use = finite if update is None else finite & update
-        (grad_K, _), (grad_L, _) = pathwise_estimates(*self.pathwise, f.movedim(1, 0), U, V, mom, update=use)
+        (grad_K, _), (grad_L, _) = pathwise_estimates(*self.pathwise, f.movedim(1, 0), U, V, k_moments, l_moments,
+                                                      update=use)
         return finite, (grad_K, grad_L)
 
     def _finish_estimates(self, finite, f, S_i, grad_K, grad_L) -> _Estimates:
