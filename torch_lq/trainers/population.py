@@ -52,8 +52,7 @@ from torch_lq._validation import check_seed
 from torch_lq.collectors.compiled import RolloutKernel
 from torch_lq.collectors.perturbed import crn_blocks, orthogonal_perturbations, sphere_perturbations
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
-from torch_lq.objectives.pathwise_cv import (K_ROLLOUT_MOMENTS, L_ROLLOUT_MOMENTS, pair_control_variates,
-                                             pathwise_estimates, trajectory_moments)
+from torch_lq.objectives.pathwise_cv import pair_control_variates, pathwise_estimates, trajectory_moments
 from torch_lq.system import LQSystem
 from torch_lq.trainers.common import TrainResult, initial_policy, judge_admissible, progress_row
 from torch_lq.trainers.sbrpg import DEFAULT_BUDGET, DEFAULTS, SBRPGTrainer
@@ -311,7 +310,7 @@ class PopulationSBRPGTrainer:
         finite = torch.isfinite(f).all(-1).all(-1) & torch.isfinite(S_i).flatten(1).all(-1)
         f = torch.where(finite[:, None, None], f, 0.0)
         if self.pathwise is not None:
-            finite, (grad_K, grad_L) = self._pathwise(finite, f, U, V, trajectory, action_noise, update)
+            finite, (grad_K, grad_L) = self._pathwise(finite, f, W, E, U, V, trajectory, action_noise, update)
         elif two:
             diff_K, diff_L = f[:, 0] - f[:, 1], f[:, 2] - f[:, 3]
             if self.settings["control_variates"] == "noise":
@@ -324,19 +323,23 @@ class PopulationSBRPGTrainer:
             grad_K, grad_L = _mean_direction(f[:, 0], U, d_K), _mean_direction(f[:, 1], V, d_L)
         return self._finish_estimates(finite, f, S_i, grad_K, grad_L)
 
-    def _pathwise(self, finite, f, U, V, trajectory, action_noise, update) -> tuple[torch.Tensor, tuple]:
+    def _pathwise(self, finite, f, W, E, U, V, trajectory, action_noise, update) -> tuple[torch.Tensor, tuple]:
         """(usable [S], (ĝ_K, ĝ_L)) by :func:`~torch_lq.objectives.pathwise_cv.pathwise_estimates` on every
-        learner's moments (:func:`~torch_lq.objectives.pathwise_cv.trajectory_moments`, as SBRPGLoss); a learner
+        learner's moments (:func:`~torch_lq.objectives.pathwise_cv.trajectory_moments` of the trajectories for
+        the lead moments; Σγ^t ε_t x_tᵀ = W and Σγ^t (ε_tε_tᵀ − I) = E as the kernel summed them); a learner
         whose rollouts or moments are not finite, or that is not in ``update``, leaves its fit unchanged."""
         x = trajectory.permute(2, 1, 3, 0, 4)                                     # [4, S, M, l + 1, m]
         eps = action_noise.permute(2, 1, 3, 0, 4).expand(4, -1, -1, -1, -1)     # [4, S, M, l, n]
-        moments = [trajectory_moments(x[half, ..., :-1, :], eps[half], x[half, ..., 1:, :], gamma=self.system.gamma,
-                                      lags=self.lags, names=names)
-                   for half, names in ((slice(0, 2), K_ROLLOUT_MOMENTS), (slice(2, 4), L_ROLLOUT_MOMENTS))]
-        for value in (v for mom in moments for v in mom.values()):
+        W, E = W.movedim(1, 0), E.movedim(1, 0)                                   # [4, S, M, ·, ·]
+        lead = {name: trajectory_moments(x[half, ..., :-1, :], eps[half], x[half, ..., 1:, :], gamma=self.system.gamma,
+                                         lags=self.lags, names=(name,))[name]
+                for half, name in ((slice(0, 2), "lead_noise"), (slice(2, 4), "lead_state"))}
+        k_moments = dict(noise_state=W[:2], lead_noise=lead["lead_noise"])
+        l_moments = dict(noise_moment=E[2:], state_noise=W[2:].mT, lead_state=lead["lead_state"])
+        for value in (*k_moments.values(), *l_moments.values()):
             finite = finite & torch.isfinite(value.transpose(0, 1)).flatten(1).all(-1)
         keep = finite.view(1, -1, 1, 1, 1)
-        k_moments, l_moments = ({k: torch.where(keep, v, 0.0) for k, v in mom.items()} for mom in moments)
+        k_moments, l_moments = ({k: torch.where(keep, v, 0.0) for k, v in mom.items()} for mom in (k_moments, l_moments))
         use = finite if update is None else finite & update
         (grad_K, _), (grad_L, _) = pathwise_estimates(*self.pathwise, f.movedim(1, 0), U, V, k_moments, l_moments,
                                                       update=use)
