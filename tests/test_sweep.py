@@ -126,6 +126,16 @@ class TestGrid:
         assert run_cli("sweep", str(grid), "--out", str(tmp_path / "other")) == 2
         assert "is not a sweep's results.csv" in capsys.readouterr().err
 
+    @pytest.mark.parametrize("kwargs, error, match", [
+        (dict(workers=0), ValueError, "workers must be a positive integer, got 0"),
+        (dict(workers=2.0), TypeError, "workers must be a positive integer, got float 2.0"),
+        (dict(threads=True), TypeError, "threads must be a positive integer, got bool True"),
+    ])
+    def test_bad_workers_or_threads_from_python(self, tmp_path, kwargs, error, match):
+        with pytest.raises(error, match=match):
+            run_sweep(load_grid(write_grid(tmp_path, GRID)), tmp_path / "out", **kwargs)
+        assert not (tmp_path / "out").exists()
+
 
 class TestSweep:
     def test_process_sweep_records_every_cell(self, process_sweep):

@@ -327,7 +327,7 @@ class TestRandomArguments:
         ((2, 1), dict(target_radius=1.0), ValueError, r"target_radius must be a finite number in \(0, 1\)"),
         ((2, 1), dict(target_radius=0.0), ValueError, r"target_radius must be a finite number in \(0, 1\)"),
         ((2, 1), dict(noise_scale=-0.1), ValueError, "noise_scale must be a finite number ≥ 0"),
-        ((2, 1), dict(additive=1), TypeError, "additive must be a bool"),
+        ((2, 1), dict(additive=1), TypeError, "additive must be True or False"),
         ((2, 1), dict(dtype=torch.float16), TypeError, "dtype must be torch.float32 or torch.float64"),
     ])
     def test_refused_naming_the_parameter(self, args, kwargs, error, match):

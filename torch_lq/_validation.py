@@ -19,9 +19,7 @@ Validators that still live elsewhere (their files were being edited when the oth
 each is to be migrated to the helper named after it):
 
 - ``collectors/perturbed.py``: ``orthogonal`` → :func:`check_bool`.
-- ``trainers/population.py`` ``history_every`` → :func:`check_int`; ``system.py`` ``additive`` →
-  :func:`check_bool`; ``sweep/executors.py`` ``workers`` and ``sweep/runner.py`` ``threads`` → :func:`check_int`
-  (the sweep CLI catches only ValueError: a wrong kind would then need catching there too).
+- ``trainers/population.py`` ``history_every`` → :func:`check_int`.
 - ``trainers/sbrpg.py``: ``_check_int``/``_check_number`` delegate here; their call sites may call
   :func:`check_int`/:func:`check_number` directly (``allow_zero=False`` is ``low_open=True``).
 """

@@ -269,8 +269,7 @@ class LQSystem:
         state_noise, input_noise = V.check_int("state_noise", state_noise, low=0), \
             V.check_int("input_noise", input_noise, low=0)
         generator = V.check_generator("generator", generator)
-        if not isinstance(additive, bool):
-            raise V.InvalidTypeError(f"additive must be a bool, got {type(additive).__name__} {additive!r}")
+        V.check_bool("additive", additive)
         gamma = V.check_gamma(gamma)
         noise_scale = V.check_number("noise_scale", noise_scale, low=0.0)
         target_radius = V.check_number("target_radius", target_radius, low=0.0, high=1.0, low_open=True,

@@ -17,6 +17,7 @@ from typing import Iterable, Iterator
 
 import torch
 
+from torch_lq import _validation as V
 from torch_lq.sweep.grid import Cell
 from torch_lq.system import LQSystem
 from torch_lq.trainers import api
@@ -194,9 +195,10 @@ def _import_ray():
 
 
 def make_executor(kind: str, workers: int | None, ray_address: str | None = None):
-    """The executor named ``kind`` (one of :data:`EXECUTORS`); ValueError for a bad argument."""
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+    """The executor named ``kind`` (one of :data:`EXECUTORS`); ValueError for a bad argument (TypeError for
+    ``workers`` of the wrong kind)."""
+    if workers is not None:
+        V.check_int("workers", workers)
     if kind == "process":
         if ray_address is not None:
             raise ValueError("--ray-address applies to --executor ray only")

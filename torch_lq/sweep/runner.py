@@ -11,6 +11,7 @@ from typing import Iterator
 
 import tqdm
 
+from torch_lq import _validation as V
 from torch_lq.sweep.executors import make_executor
 from torch_lq.sweep.grid import Grid
 from torch_lq.sweep.results import ResultsFile
@@ -29,7 +30,8 @@ def run_sweep(grid: Grid, out: str | Path, *, executor: str = "process", workers
     :mod:`torch_lq.sweep.results`) and propagates as KeyboardInterrupt once the executor is stopped.
 
     Raises:
-        ValueError: (before any cell runs) a bad executor, ``ray_address`` without Ray, Ray not
+        ValueError: (before any cell runs) a bad executor, ``workers`` or ``threads`` below 1 (TypeError:
+            not an integer), ``ray_address`` without Ray, Ray not
             installed, ``out`` a file or holding a results.csv of other columns.
 
     Returns:
@@ -38,8 +40,7 @@ def run_sweep(grid: Grid, out: str | Path, *, executor: str = "process", workers
         ``wall_s`` spent starting the executor's workers; 0 when no cell ran) and ``results`` (the path).
     """
     start = time.perf_counter()
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"threads must be a positive integer (intra-op threads per worker), got {threads!r}")
+    V.check_int("threads", threads)
     pool = make_executor(executor, workers, ray_address)
     with ResultsFile(out) as results:
         finished = results.finished(retry_failed=retry_failed)
