@@ -3,7 +3,8 @@
 Two sections (``--section population kernel``, both by default), every ratio against a baseline run
 in the same process, ``torch.set_num_threads(--threads)`` (default 1):
 
-- ``population``: wall time of :func:`~torch_lq.trainers.population.train_population` with S = 1, 8 and
+- ``population``: wall time of :func:`~torch_lq.trainers.population.train_population` (SBRPGTrainer's
+  defaults: pathwise control variates, orthogonal blocks) with S = 1, 8 and
   64 learners (``--learners``) of ``--budget`` env steps each (default 1e6), against one learner
   (the population with S = 1, and one :func:`~torch_lq.trainers.sbrpg.train_sbrpg` run, whose wall
   includes its per-iteration exact history rows); and the median relative error over the first
@@ -52,22 +53,28 @@ def population_section(args, system: LQSystem, optimum, device: torch.device) ->
         _sync(device)
         return time.perf_counter() - start, results
 
-    one, one_results = timed(1)
-    start = time.perf_counter()
-    train_sbrpg(system, budget=budget, seed=0, optimum=optimum)
-    single_wall = time.perf_counter() - start
+    def baselines() -> tuple[float, float, list]:
+        one, results = timed(1)
+        start = time.perf_counter()
+        train_sbrpg(system, budget=budget, seed=0, optimum=optimum)
+        return one, time.perf_counter() - start, results
+
+    first = baselines()                            # the one-learner baselines before and after the populations:
+    walls, population = {}, {}                     # under a varying load, the smaller of each is used
+    for S in args.learners:
+        walls[S], population[S] = timed(S)
+    second = baselines()
+    one, single_wall, one_results = min(first[0], second[0]), min(first[1], second[1]), first[2]
     print(f"paper system, budget {budget:.3g} env steps per learner, {args.dtype}, device {device}, "
-          f"torch.set_num_threads({args.threads}); one learner: population S=1 {one:.2f} s, "
-          f"train_sbrpg {single_wall:.2f} s\n")
+          f"torch.set_num_threads({args.threads}); one learner (before / after the populations): population S=1 "
+          f"{first[0]:.2f} / {second[0]:.2f} s, train_sbrpg {first[1]:.2f} / {second[1]:.2f} s (the smaller used)\n")
     print("| learners | wall (s) | × population S=1 | × train_sbrpg | env steps/s (all learners) "
           "| median rel. error | target |")
     print("|---|---|---|---|---|---|---|")
     print(f"| 1 | {one:.2f} | 1.00 | {one / single_wall:.2f} | {budget / one:.3g} "
           f"| {one_results[0].relative_error:.2e} | |")
-    population = {}
-    for S in args.learners:
-        wall, results = timed(S)
-        population[S] = results
+    for S, wall in walls.items():
+        results = population[S]
         target = {8: "≤ 2.5×", 64: "≤ 8×"}.get(S, "")
         steps = sum(r.env_steps for r in results)
         print(f"| {S} | {wall:.2f} | {wall / one:.2f} | {wall / single_wall:.2f} | {steps / wall:.3g} "

@@ -214,6 +214,14 @@ def test_per_learner_system_refusals(paper_system, random_system):
         train_population([paper_system] * 2, seeds=[0, 1], budget=100_000, optimum=exact.solve_riccati(paper_system))
 
 
+def test_a_step_rule_the_population_does_not_implement_is_refused(monkeypatch, paper_system):
+    """A step rule of SBRPGTrainer outside the population's own list is refused by name, never replaced."""
+    import torch_lq.trainers.population as population
+    monkeypatch.setattr(population, "_STEP_RULES", ("fixed",))
+    with pytest.raises(ValueError, match="step_rule='[a-z]+' is not implemented by the population trainer"):
+        PopulationSBRPGTrainer(paper_system, seeds=[0], budget=100_000)
+
+
 @pytest.mark.gpu
 def test_population_on_cuda_matches_cpu_statistically(paper_system):
     seeds = list(range(8))

@@ -55,12 +55,16 @@ from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
 from torch_lq.objectives.pathwise_cv import pair_control_variates, pathwise_estimates, trajectory_moments
 from torch_lq.system import LQSystem
 from torch_lq.trainers.common import TrainResult, initial_policy, judge_admissible, progress_row
+from torch_lq.trainers import sbrpg as sbrpg_trainer
 from torch_lq.trainers.sbrpg import DEFAULT_BUDGET, DEFAULTS, SBRPGTrainer
 
 __all__ = ["PopulationSBRPGTrainer", "train_population", "PER_LEARNER"]
 
 #: Settings that may differ between learners (a scalar, or one value per learner).
 PER_LEARNER = ("lr_K", "lr_Sigma", "radius")
+
+#: The step rules of SBRPGTrainer that the population implements (any other is refused).
+_STEP_RULES = ("preconditioned", "normalized", "fixed")
 
 
 def _per_learner(name: str, value, count: int) -> list:
@@ -207,7 +211,7 @@ class PopulationSBRPGTrainer:
         self.trusted_cost = torch.full((S,), math.inf, **opts)
         self.trusted_K, self.trusted_Sigma = self.K.clone(), self.K_avg.new_zeros(self.Sigma_avg.shape)
         self.first_cost = torch.full((S,), math.nan, **opts)
-        self.curvature = torch.zeros_like(self.Sigma_avg)
+        self.curvature, self.curvature_var = torch.zeros_like(self.Sigma_avg), torch.zeros_like(self.Sigma_avg)
         self.has_curvature = zeros(torch.bool)
         self.previous_K, self.previous_L, self.has_previous = self.K.clone(), self.L.clone(), zeros(torch.bool)
         self.pathwise = None
@@ -232,6 +236,9 @@ class PopulationSBRPGTrainer:
                 cache[key] = SBRPGTrainer(system, budget=budget, **dict(zip(PER_LEARNER, values)), **settings)
             out.append((values, cache[key].settings))
         base = dict(out[0][1])
+        if base["step_rule"] not in _STEP_RULES:
+            raise ValueError(f"step_rule={base['step_rule']!r} is not implemented by the population trainer (only "
+                             f"{_STEP_RULES}); use train_sbrpg for it")
         if base["control_variates"] != "none" and base["estimator"] != "two_point":
             raise ValueError(f"control_variates={base['control_variates']!r} needs estimator='two_point' "
                              f"(antithetic pairs on common random numbers)")
@@ -421,28 +428,52 @@ class PopulationSBRPGTrainer:
         return stop
 
     def _step_sizes(self, go, est: _Estimates, L) -> tuple[torch.Tensor, torch.Tensor]:
-        """SBRPGTrainer._step_sizes per learner: (η₁ [S], η₂ [S]), η₂ capped by the Σ trust region."""
+        """SBRPGTrainer._step_sizes per learner: (η₁ [S], η₂ [S]), η₂ capped by the Σ trust region; the
+        ``preconditioned`` rule also multiplies ``est.direction_K`` by the damped inverse curvature."""
         cfg = self.settings
         s = (cfg["decay_start"] / (cfg["decay_start"] + self.iteration.to(self.dtype))) ** cfg["decay"]
         if cfg["step_rule"] == "fixed":
             eta_K, eta_Sigma = self.lr_K * s, self.lr_Sigma * s
         else:
-            M_hat = torch.where(go[:, None, None], est.curvature, 0.0)
-            ema = torch.where(self.has_curvature[:, None, None], self.curvature.lerp(M_hat, cfg["curvature_ema"]),
-                              M_hat)
-            self.curvature = torch.where(go[:, None, None], ema, self.curvature)
-            self.has_curvature |= go
+            self._update_curvature(go, est.curvature)
             g, l, tau = self.system.gamma, self.l, self.system.tau
-            norm_K = torch.linalg.matrix_norm(self.curvature, ord=2)
             norm_Sigma = torch.linalg.matrix_norm(L.mT @ self.curvature @ L, ord=2).clamp_min(tau / 2)
-            eta_K = torch.where(norm_K > 0, self.lr_K * s / norm_K, 0.0)
             eta_Sigma = torch.where(norm_Sigma > 0, self.lr_Sigma * s * (1 - g) / ((1 - g ** l) * norm_Sigma), 0.0)
+            if cfg["step_rule"] == "preconditioned":
+                est.direction_K = self._damped_inverse_curvature() @ est.direction_K
+                eta_K = self.lr_K * s
+            else:
+                norm_K = torch.linalg.matrix_norm(self.curvature, ord=2)
+                eta_K = torch.where(norm_K > 0, self.lr_K * s / norm_K, 0.0)
         G = torch.where(go[:, None, None], est.grad_Sigma, 0.0)          # a diverged learner's Ĝ is not finite
         eig = torch.linalg.eigvalsh(L.mT @ G @ L)
         top, low = eig[:, -1], eig[:, 0]
         eta_Sigma = torch.where(top > 0, torch.minimum(eta_Sigma, 0.5 / top), eta_Sigma)
         eta_Sigma = torch.where(low < 0, torch.minimum(eta_Sigma, 1.0 / -low), eta_Sigma)
         return eta_K, eta_Sigma
+
+    def _update_curvature(self, go, M_hat) -> None:
+        """SBRPGTrainer._update_curvature for the learners of ``go``: M̄ ← M̄ + β(M̂ − M̄), V̄ ← (1−β)V̄ + β(M̂ − M̄)⊙(M̂ − M̄)
+        (M̄ = M̂ and V̄ = 0 at a learner's first)."""
+        beta, first = self.settings["curvature_ema"], ~self.has_curvature[:, None, None]
+        M_hat = torch.where(go[:, None, None], M_hat, 0.0)                 # a diverged learner's M̂ is not finite
+        deviation = M_hat - self.curvature
+        curvature = torch.where(first, M_hat, self.curvature + beta * deviation)
+        variance = torch.where(first, 0.0, self.curvature_var.lerp(deviation * deviation, beta))
+        self.curvature = torch.where(go[:, None, None], curvature, self.curvature)
+        self.curvature_var = torch.where(go[:, None, None], variance, self.curvature_var)
+        self.has_curvature |= go
+
+    def _damped_inverse_curvature(self) -> torch.Tensor:
+        """SBRPGTrainer._damped_inverse_curvature per learner: (M̄₊ + λI)⁻¹ [S, n, n] with
+        λ = max((β/(2−β))^½ ‖V̄^½‖_F, MIN_DAMPING·‖M̄₊‖) (zero where λ is not positive)."""
+        beta = self.settings["curvature_ema"]
+        w, Q = torch.linalg.eigh(self.curvature)
+        w = w.clamp_min(0)
+        damping = torch.maximum((beta / (2 - beta) * self.curvature_var.sum((-2, -1))).sqrt(),
+                                sbrpg_trainer.MIN_DAMPING * w[:, -1])
+        inverse = (Q / (w + damping[:, None]).unsqueeze(-2)) @ Q.mT
+        return torch.where((damping > 0)[:, None, None], inverse, 0.0)
 
     def _safeguarded_step(self, go, K_old, L_old, est: _Estimates, eta_K, eta_Sigma) -> None:
         """SBRPGTrainer._safeguarded_step per learner: propose, test, halve on rejection."""
