@@ -13,9 +13,10 @@ from torch_lq.cli import main
 from torch_lq.errors import IdentificationError
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.objectives import IPOLoss
-from torch_lq.objectives.lstdq import LSTDQ, LSTDQStatistics, features, next_features, soft_improvement
+from torch_lq.objectives.lstdq import LSTDQ, LSTDQStatistics, TDScale, features, soft_improvement
 from torch_lq.trainers.ce import make_sampler
 from torch_lq.trainers.common import initial_policy
+from torch_lq.trainers import lspi
 from torch_lq.trainers.lspi import soft_lspi, train_lspi
 
 from test_ce import sealed_rollouts
@@ -24,6 +25,12 @@ from test_ce import sealed_rollouts
 def _vector_system(unstable: bool = False) -> LQSystem:
     system = LQSystem.random(3, 2, generator=torch.Generator().manual_seed(3), state_noise=2, input_noise=2)
     return system.replace(A=1.3 * system.A) if unstable else system
+
+
+def _comparison_3x2() -> LQSystem:
+    """The random 3×2 system of experiments/compare_methods.py (system seed 0, additive noise)."""
+    return LQSystem.random(3, 2, generator=torch.Generator().manual_seed(0), state_noise=2, input_noise=2,
+                           additive=True)
 
 
 def exact_H(system: LQSystem, K: torch.Tensor, Sigma: torch.Tensor) -> tuple[torch.Tensor, float]:
@@ -43,9 +50,11 @@ def _policy(system: LQSystem, scale: float = 0.3) -> tuple[torch.Tensor, torch.T
     return K, Sigma
 
 
+@pytest.mark.parametrize("weight", ["none", "prior", "random"])
 @pytest.mark.parametrize("name", ["paper", "vector"])
-def test_fixed_point_with_exact_expectations_is_the_exact_H(name):
-    """LSTD-Q fed E[x'x'ᵀ | x, u] (from the model, here in the test) returns the exact H and c."""
+def test_fixed_point_with_exact_expectations_is_the_exact_H(name, weight):
+    """LSTD-Q fed E[x'x'ᵀ | x, u] (from the model, here in the test) returns the exact H and c, with or
+    without instrument weights: the weighted estimator has the same fixed point (docs/baselines.md §5)."""
     system = LQSystem.paper() if name == "paper" else _vector_system()
     m, n = system.state_dim, system.action_dim
     K, Sigma = _policy(system)
@@ -60,25 +69,46 @@ def test_fixed_point_with_exact_expectations_is_the_exact_H(name):
     i, j = torch.triu_indices(m, m)
     xi = torch.cat([second[:, i, j], torch.ones(200, 1, dtype=torch.float64)], dim=1)
     cost = ((x @ system.Q) * x).sum(1) + ((u @ system.R) * u).sum(1)
+    phi = features(x, u)
+    w = {"none": None, "prior": TDScale.prior(phi, m + n).weights(phi),
+         "random": torch.rand(200, generator=g, dtype=torch.float64).exp() ** 8}[weight]
     critic = LSTDQ(m, n, gamma=system.gamma, tau=system.tau)
-    H, c = critic.quadratic(critic.solve(LSTDQStatistics.from_features(features(x, u), xi, cost), K, Sigma))
+    H, c = critic.quadratic(critic.solve(LSTDQStatistics.from_features(phi, xi, cost, w), K, Sigma))
     H_true, c_true = exact_H(system, K, Sigma)
     torch.testing.assert_close(H, H_true, rtol=1e-10, atol=1e-12)
     assert float(c) == pytest.approx(c_true, rel=1e-10)
 
 
+@pytest.mark.parametrize("weighting", ["variance", "norm", "none"])
 @pytest.mark.parametrize("name", ["paper", "vector"])
-def test_estimate_is_within_five_standard_errors(name):
+def test_estimate_is_within_five_standard_errors(name, weighting):
+    """Off-policy data (behaviour N(0, 0.5·I)); the sandwich standard errors carry the weights, so the
+    z-scores are calibrated (RMS over seeds and entries measured 0.99–1.18 over 20 seeds)."""
     system = LQSystem.paper() if name == "paper" else _vector_system()
     K, Sigma = _policy(system)
     H_true, c_true = exact_H(system, K, Sigma)
-    critic = LSTDQ(system.state_dim, system.action_dim, gamma=system.gamma, tau=system.tau)
+    critic = LSTDQ(system.state_dim, system.action_dim, gamma=system.gamma, tau=system.tau, weighting=weighting)
     policy = initial_policy(system)
+    scores = []
     for seed in range(3):
         sampler, calls, steps = make_sampler(system, 40_000, 20, seed)
         est = critic(sampler.collect(policy, steps, calls), K, Sigma)
-        assert float(((est["H"] - H_true) / est["H_se"]).abs().max()) < 5
+        scores.append(((est["H"] - H_true) / est["H_se"]).flatten())
+        assert float(scores[-1].abs().max()) < 5
         assert abs(float(est["c"]) - c_true) < 5 * float(est["c_se"])
+    assert float(torch.cat(scores).pow(2).mean().sqrt()) < 2
+
+
+def test_weighting_shrinks_the_standard_errors():
+    """The efficient instrument (docs/baselines.md §5): on one data set of the vector system the weighted
+    standard errors of H_uu are a fraction of the unweighted ones (measured 0.15 on average)."""
+    system = _vector_system()
+    K, Sigma = _policy(system)
+    sampler, calls, steps = make_sampler(system, 40_000, 20, 0)
+    data = sampler.collect(initial_policy(system), steps, calls)
+    se = {w: LSTDQ(3, 2, gamma=system.gamma, tau=system.tau, weighting=w)(data, K, Sigma)["H_se"][3:, 3:]
+          for w in ("none", "variance")}
+    assert float((se["variance"] / se["none"]).mean()) < 0.5
 
 
 @pytest.mark.parametrize("name", ["paper", "vector"])
@@ -106,6 +136,18 @@ def test_lspi_on_an_open_loop_unstable_vector_system():
     assert result.history[0]["rel_error"] > 10 * result.relative_error
 
 
+def test_weighted_lspi_meets_the_3x2_target_at_a_tenth_of_its_budget():
+    """Issue 12's ≤ 1e-3 at 1e6 on the comparison's 3×2 system, here at 1e5 (2 seeds); plain LSTD-Q on the
+    same rollouts is several times worse (docs/baselines.md §7)."""
+    system = _comparison_3x2()
+    for seed in (0, 1):
+        weighted = train_lspi(system, budget=100_000, seed=seed)
+        plain = train_lspi(system, budget=100_000, seed=seed, weighting="none")
+        assert weighted.relative_error < 1e-3 and weighted.stopped is None
+        assert plain.relative_error > 3 * weighted.relative_error
+        assert [row["iteration"] for row in weighted.history] == list(range(len(weighted.history)))
+
+
 def test_the_learner_never_reads_the_system():
     system = _vector_system()
     policy = initial_policy(system)
@@ -113,8 +155,38 @@ def test_the_learner_never_reads_the_system():
                           gamma=system.gamma, tau=system.tau)
     sealed = soft_lspi(sealed_rollouts(system.to(), 60_000, seed=4), policy.K, policy.Sigma,
                        gamma=system.gamma, tau=system.tau)
-    assert len(sealed) == len(reference)
-    torch.testing.assert_close(sealed[-1], reference[-1], rtol=0, atol=0)
+    assert len(sealed.iterates) == len(reference.iterates) and set(sealed.passes) == {0, 1}
+    torch.testing.assert_close(sealed.iterates[-1], reference.iterates[-1], rtol=0, atol=0)
+
+
+def _failing_after(monkeypatch, calls: int) -> None:
+    """soft_improvement as imported by the trainer, raising IdentificationError from its call ``calls`` + 1."""
+    count = [0]
+
+    def improvement(H, state_dim, tau):
+        count[0] += 1
+        if count[0] > calls:
+            raise IdentificationError("the estimated H_uu is not positive definite (test)")
+        return soft_improvement(H, state_dim, tau)
+
+    monkeypatch.setattr(lspi, "soft_improvement", improvement)
+
+
+def test_an_estimate_without_a_policy_after_the_first_stops_at_the_last_iterate(monkeypatch):
+    """The fallback of soft_lspi: the run ends at the last iterate, the reason stated (in TrainResult.stopped)."""
+    system = LQSystem.paper()
+    _failing_after(monkeypatch, 2)
+    result = train_lspi(system, budget=20_000, seed=0)
+    assert result.iterations == 2
+    assert result.stopped == ("pass 0, iteration 3: the estimated H_uu is not positive definite (test); "
+                              "returning the last iterate (iteration 2)")
+    assert result.relative_error < result.history[0]["rel_error"]
+
+
+def test_an_estimate_without_a_policy_first_is_a_named_error(monkeypatch):
+    _failing_after(monkeypatch, 0)
+    with pytest.raises(IdentificationError, match="H_uu"):
+        train_lspi(LQSystem.paper(), budget=20_000, seed=0)
 
 
 def test_indefinite_H_uu_is_a_named_error():
@@ -131,6 +203,7 @@ def test_indefinite_H_uu_is_a_named_error():
     (dict(max_iterations=0), ValueError, "^max_iterations must be a positive integer, got 0$"),
     (dict(tol=-1.0), ValueError, "^tol must be a finite number ≥ 0, got -1.0$"),
     (dict(tol=None), TypeError, "^tol must be a real number, got NoneType None$"),
+    (dict(weighting="cubic"), ValueError, "^weighting must be one of 'variance', 'norm', 'none', got str 'cubic'$"),
     (dict(horizon=True), TypeError, "^horizon must be a positive integer, got bool True$")])
 def test_bad_arguments_are_refused(kwargs, error, match):
     with pytest.raises(error, match=match):
@@ -143,6 +216,7 @@ def test_bad_arguments_are_refused(kwargs, error, match):
     (dict(gamma=1.0), ValueError, r"^gamma must lie in the open interval \(0, 1\), got 1.0$"),
     (dict(tau=-0.1), ValueError, "^tau must be a finite number ≥ 0, got -0.1$"),
     (dict(state_dim=0), ValueError, "^state_dim must be a positive integer, got 0$"),
+    (dict(weighting=None), ValueError, "^weighting must be one of 'variance', 'norm', 'none', got NoneType None$"),
     (dict(chunk_size=2.0), TypeError, "^chunk_size must be a positive integer, got float 2.0$")])
 def test_lstdq_arguments_are_refused_by_name(kwargs, error, match):
     args = dict(state_dim=3, action_dim=2, gamma=0.9, tau=0.1) | kwargs

@@ -22,6 +22,13 @@ The Q-function class is exact, so the population solution is the true θ under a
 over u' is taken in closed form, no importance weights).  The sums Σφφᵀ, Σφξᵀ, Σφc do not depend on
 the evaluated policy, so policy iteration on a fixed data set costs one small solve per step.
 
+Instrument weighting (docs/baselines.md §5): the Bellman equation holds conditionally on z, so
+Σ_t w(z_t) φ_t (φ_t − γ T_π ξ_t)ᵀ θ = Σ_t w(z_t) φ_t (c_t + γ h) is consistent for any weight w(z) > 0
+and has the same exact-expectation fixed point; w = 1/Var(δ | z) is the efficient instrument.  The
+weights are w = 1/s(z)² with s a model of the TD error's conditional standard deviation that is
+quadratic in z (:class:`TDScale`): the prior s = c + ‖z‖² (c the data median of ‖z‖²), then
+(``weighting="variance"``) s fitted to |δ| from a first pass.
+
 Why a critic module and not a ``LossModule``: LSTD-Q is a closed-form least-squares (instrumental
 variable) solve, not an objective to descend, and the improvement is an exact arg-min; a loss with
 gradients would add a step size and an inner loop that converge to the same point.  The update
@@ -41,12 +48,18 @@ from torch_lq import _validation as V
 from torch_lq.errors import IdentificationError
 from torch_lq.modules.sysid import TRANSITION_KEYS, monomials, symmetric_from_monomials
 
-__all__ = ["LSTDQ", "LSTDQStatistics", "soft_improvement", "expected_next_features"]
+__all__ = ["LSTDQ", "LSTDQStatistics", "TDScale", "WEIGHTINGS", "soft_improvement", "expected_next_features"]
+
+#: The instrument weightings of :class:`LSTDQ`: none (w = 1), norm (the prior scale), variance (fitted).
+WEIGHTINGS = ("variance", "norm", "none")
+#: The fitted scale is floored at this fraction of its data median (weights ≤ 100× the median weight).
+SCALE_FLOOR = 0.1
 
 
 @dataclass
 class LSTDQStatistics:
-    """The policy-independent sums of LSTD-Q: Σφφᵀ [d, d], Σφξᵀ [d, s_m + 1], Σφc [d] (d = s_z + 1)."""
+    """The policy-independent sums of LSTD-Q: Σwφφᵀ [d, d], Σwφξᵀ [d, s_m + 1], Σwφc [d] (d = s_z + 1),
+    w the instrument weights (1 if unweighted)."""
 
     phi_phi: torch.Tensor
     phi_xi: torch.Tensor
@@ -54,10 +67,12 @@ class LSTDQStatistics:
     count: int
 
     @classmethod
-    def from_features(cls, phi: torch.Tensor, xi: torch.Tensor, cost: torch.Tensor) -> "LSTDQStatistics":
+    def from_features(cls, phi: torch.Tensor, xi: torch.Tensor, cost: torch.Tensor,
+                      weight: torch.Tensor | None = None) -> "LSTDQStatistics":
         """From features φ [N, d], next-state features ξ [N, s_m + 1] (samples, or their conditional
-        expectations) and costs c [N]."""
-        return cls(phi.mT @ phi, phi.mT @ xi, phi.mT @ cost, phi.shape[0])
+        expectations), costs c [N] and instrument weights w [N] (default 1)."""
+        instrument = phi if weight is None else phi * weight[:, None]
+        return cls(instrument.mT @ phi, instrument.mT @ xi, instrument.mT @ cost, phi.shape[0])
 
     def __add__(self, other: "LSTDQStatistics") -> "LSTDQStatistics":
         return LSTDQStatistics(self.phi_phi + other.phi_phi, self.phi_xi + other.phi_xi,
@@ -73,6 +88,36 @@ def features(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 def next_features(x_next: torch.Tensor) -> torch.Tensor:
     """ξ(x') = [monomials of x'; 1]  [N, s_m + 1]."""
     return torch.cat([monomials(x_next), x_next.new_ones(*x_next.shape[:-1], 1)], dim=-1)
+
+
+@dataclass(frozen=True)
+class TDScale:
+    """A model s(z) = max(φ(z)ᵀβ, floor) of the conditional standard deviation of the TD error δ,
+    quadratic in z; its instrument weights are w(z) = 1/s(z)² (docs/baselines.md §5).
+
+    Var(δ | z) = γ² Var(x'ᵀP̃x' | z) is a quartic polynomial in z (a constant where W ≠ 0, quadratic
+    and quartic terms through the mean and the multiplicative noise), so its square root grows like
+    ‖z‖² and a quadratic s captures it to first order.  Any s > 0 keeps LSTD-Q consistent.
+    """
+
+    beta: torch.Tensor
+    floor: float
+
+    @classmethod
+    def prior(cls, phi_sample: torch.Tensor, k: int) -> "TDScale":
+        """s(z) = c + ‖z‖², c = the median of ‖z‖² over the features ``phi_sample`` [N, d] of z ∈ ℝᵏ (fixed
+        before any fit; ‖z‖² is the sum of the diagonal monomials z_a²)."""
+        i, j = torch.triu_indices(k, k, device=phi_sample.device)
+        beta = torch.cat([(i == j).to(phi_sample.dtype), phi_sample.new_zeros(1)])
+        c = float((phi_sample @ beta).median())
+        if not c > 0:
+            raise IdentificationError("the sampled state-actions are all zero: nothing to weight")
+        beta[-1] = c
+        return cls(beta, c)
+
+    def weights(self, phi: torch.Tensor) -> torch.Tensor:
+        """w = 1/s(z)² [N] from the features φ(z) [N, d]."""
+        return (phi @ self.beta).clamp_min(self.floor).pow(-2)
 
 
 def expected_next_features(K: torch.Tensor, Sigma: torch.Tensor) -> torch.Tensor:
@@ -140,13 +185,16 @@ class LSTDQ(TensorDictModuleBase):
         state_dim, action_dim: m, n.
         gamma: discount γ ∈ (0, 1).
         tau: entropy temperature τ ≥ 0.
+        weighting: the instrument weights (:data:`WEIGHTINGS`): ``"variance"`` (default) solves with the
+            prior scale c + ‖z‖², fits the TD error's scale at that solution and solves again with it;
+            ``"norm"`` stops after the first solve; ``"none"`` is plain LSTD-Q (w = 1).
         chunk_size: transitions per chunk of the feature computations.
 
     ``forward(transitions, K, Sigma)`` returns a TensorDict with ``H`` [m+n, m+n], ``c`` and their
     HC0 (sandwich) standard errors ``H_se``, ``c_se``: the estimate of the soft Q-function of
     N(−Kx, Σ).  The transitions (keys :data:`~torch_lq.modules.sysid.TRANSITION_KEYS`) may come
-    from any behaviour policy.  :meth:`statistics` and :meth:`solve` split this for policy
-    iteration on a fixed data set.
+    from any behaviour policy.  :meth:`prior_scale`, :meth:`statistics`, :meth:`solve` and
+    :meth:`fit_scale` split this for policy iteration on a fixed data set.
 
     Raises:
         torch_lq.errors.IdentificationError: the LSTD-Q matrix is singular (unexciting data).
@@ -155,11 +203,12 @@ class LSTDQ(TensorDictModuleBase):
     in_keys = list(TRANSITION_KEYS)
     out_keys = ["H", "c", "H_se", "c_se"]
 
-    def __init__(self, state_dim: int, action_dim: int, *, gamma: float, tau: float,
+    def __init__(self, state_dim: int, action_dim: int, *, gamma: float, tau: float, weighting: str = "variance",
                  chunk_size: int = 1 << 16) -> None:
         super().__init__()
         self.state_dim, self.action_dim = V.check_int("state_dim", state_dim), V.check_int("action_dim", action_dim)
         self.gamma, self.tau = V.check_gamma(gamma), V.check_number("tau", tau, low=0.0)
+        self.weighting = V.check_choice("weighting", weighting, WEIGHTINGS)
         self.chunk_size = V.check_int("chunk_size", chunk_size)
 
     def _chunks(self, transitions: TensorDictBase):
@@ -176,13 +225,46 @@ class LSTDQ(TensorDictModuleBase):
                 raise ValueError("the transitions have non-finite states or rewards (a diverged rollout?)")
             yield features(x, u), next_features(x_next), -reward[:, 0]
 
-    def statistics(self, transitions: TensorDictBase) -> LSTDQStatistics:
-        """The policy-independent sums over ``transitions``."""
+    def prior_scale(self, transitions: TensorDictBase) -> TDScale | None:
+        """The prior :class:`TDScale` (c from the first chunk of transitions), None if unweighted."""
+        if self.weighting == "none":
+            return None
+        phi, _, _ = next(self._chunks(transitions))
+        return TDScale.prior(phi, self.state_dim + self.action_dim)
+
+    def statistics(self, transitions: TensorDictBase, scale: TDScale | None = None) -> LSTDQStatistics:
+        """The policy-independent sums over ``transitions``, weighted by ``scale``'s weights (None: w = 1)."""
         total = None
         for phi, xi, cost in self._chunks(transitions):
-            part = LSTDQStatistics.from_features(phi, xi, cost)
+            part = LSTDQStatistics.from_features(phi, xi, cost, None if scale is None else scale.weights(phi))
             total = part if total is None else total + part
         return total
+
+    def _residuals(self, phi, xi, cost, T, h, theta):
+        """The TD errors δ = c + γ(h + ξᵀT_πᵀθ) − φᵀθ (docs/baselines.md §5)."""
+        return cost + self.gamma * (h + xi @ (T.mT @ theta)) - phi @ theta
+
+    def fit_scale(self, transitions: TensorDictBase, stats: LSTDQStatistics, scale: TDScale, K: torch.Tensor,
+                  Sigma: torch.Tensor, theta: torch.Tensor) -> TDScale:
+        """The TD error's scale fitted at θ (the solution for (K, Σ) with the weights of ``scale``, whose
+        sums are ``stats``): weighted least squares of |δ| on φ with those weights (Var(|δ| | z) ∝ s(z)²),
+        floored at :data:`SCALE_FLOOR` × its median over the first chunk.
+
+        Raises:
+            torch_lq.errors.IdentificationError: the fitted scale is not positive at its median.
+        """
+        T, h = expected_next_features(K, Sigma), entropy_term(Sigma, self.tau)
+        target = torch.zeros_like(stats.phi_cost)
+        first = None
+        for phi, xi, cost in self._chunks(transitions):
+            target += (phi * scale.weights(phi)[:, None]).mT @ self._residuals(phi, xi, cost, T, h, theta).abs()
+            first = phi if first is None else first
+        beta = torch.linalg.solve(stats.phi_phi, target)
+        median = float((first @ beta).median())
+        if not median > 0:
+            raise IdentificationError("the fitted scale of the TD errors is not positive at its median: the "
+                                      "data are too few to weight (more transitions are needed)")
+        return TDScale(beta, SCALE_FLOOR * median)
 
     def _system(self, stats: LSTDQStatistics, K: torch.Tensor, Sigma: torch.Tensor):
         T = expected_next_features(K, Sigma)
@@ -205,23 +287,32 @@ class LSTDQ(TensorDictModuleBase):
         return symmetric_from_monomials(theta[:-1], self.state_dim + self.action_dim, halve=True), theta[-1]
 
     def standard_errors(self, transitions: TensorDictBase, stats: LSTDQStatistics, K: torch.Tensor,
-                        Sigma: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        """HC0 standard errors of θ: diag(A⁻¹ (Σ φφᵀ δ²) A⁻ᵀ), δ the temporal-difference residuals."""
+                        Sigma: torch.Tensor, theta: torch.Tensor, scale: TDScale | None = None) -> torch.Tensor:
+        """HC0 standard errors of θ: diag(A_w⁻¹ (Σ w²φφᵀδ²) A_w⁻ᵀ), δ the temporal-difference residuals,
+        w the weights of ``scale`` (the sums ``stats``), treated as fixed (docs/baselines.md §5)."""
         A, b, T = self._system(stats, K, Sigma)
         h = entropy_term(Sigma, self.tau)
         meat = torch.zeros_like(A)
         for phi, xi, cost in self._chunks(transitions):
-            delta = cost + self.gamma * (h + xi @ (T.mT @ theta)) - phi @ theta
+            delta = self._residuals(phi, xi, cost, T, h, theta)
+            if scale is not None:
+                delta = delta * scale.weights(phi)
             weighted = phi * delta[:, None]
             meat += weighted.mT @ weighted
         Ainv = torch.linalg.inv(A)
         return (Ainv @ meat @ Ainv.mT).diagonal().clamp_min(0).sqrt()
 
     def forward(self, transitions: TensorDictBase, K: torch.Tensor, Sigma: torch.Tensor) -> TensorDict:
-        """The estimate of the soft Q-function of N(−Kx, Σ) and its standard errors."""
-        stats = self.statistics(transitions)
+        """The estimate of the soft Q-function of N(−Kx, Σ) and its standard errors (the weighting of
+        the constructor: with ``"variance"`` the scale is fitted at the first solution for (K, Σ))."""
+        scale = self.prior_scale(transitions)
+        stats = self.statistics(transitions, scale)
         theta = self.solve(stats, K, Sigma)
-        se = self.standard_errors(transitions, stats, K, Sigma, theta)
+        if self.weighting == "variance":
+            scale = self.fit_scale(transitions, stats, scale, K, Sigma, theta)
+            stats = self.statistics(transitions, scale)
+            theta = self.solve(stats, K, Sigma)
+        se = self.standard_errors(transitions, stats, K, Sigma, theta, scale)
         H, c = self.quadratic(theta)
         H_se, c_se = self.quadratic(se)
         return TensorDict(H=H, c=c, H_se=H_se, c_se=c_se, batch_size=[])
