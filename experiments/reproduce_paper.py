@@ -87,7 +87,7 @@ def _methods(args: Args) -> dict[str, tuple[bool, Callable[[LQSystem, list[int]]
         "RPG (exact gradient)": (False, lambda s, seeds: [train_rpg(s, iterations=args.rpg_iterations)]),
         "IPO (policy iteration)": (False, lambda s, seeds: [train_ipo(s, iterations=args.ipo_iterations)]),
         "SB-RPG, paper (one-point, ½L⁻¹ĝ)": (True, population(**PAPER_SETTINGS)),
-        "SB-RPG, torch_lq default (two-point CRN, Cholesky; population: noise CVs)": (True, population()),
+        "SB-RPG, torch_lq default (two-point CRN, Cholesky, pathwise CVs)": (True, population()),
     }
 
 
