@@ -1,9 +1,10 @@
 """Many SB-RPG learners in one batch (docs/theory.md §8): :class:`PopulationSBRPGTrainer`.
 
 S independent learners — different seeds and, optionally, different scalar settings ``lr_K``,
-``lr_Sigma``, ``radius`` and different systems of the same shapes — advance together: one Python-level iteration rolls out every learner's
-4M perturbed policies as one tensor batch [S, 4, M] (:class:`~torch_lq.collectors.compiled.RolloutKernel`)
-and updates all of them with vectorised tensor code; there is no Python loop over learners except
+``lr_Sigma``, ``radius`` and different systems of the same shapes — advance together: one
+Python-level iteration rolls out every learner's 4M perturbed policies as one tensor batch
+[S, 4, M] (:class:`~torch_lq.collectors.compiled.RolloutKernel`) and updates all of them with
+vectorised tensor code; there is no Python loop over learners except
 to draw each learner's random numbers from its own generator (so a learner's stream does not
 depend on the others).
 
@@ -13,8 +14,8 @@ and resolved by building one ``SBRPGTrainer`` per distinct setting, which also d
 check), the estimator of :class:`~torch_lq.objectives.sbrpg.SBRPGLoss` (two-point antithetic pairs
 on common random numbers in orthogonal blocks with the pathwise control variates — the same
 :func:`~torch_lq.objectives.pathwise_cv.pathwise_estimates`, one fit per learner — or the noise ones,
-or the paper's one-point estimate; exact Cholesky or the paper's pull-back), the curvature-normalised or fixed step rule with
-the Σ trust region, the polynomial-decay average, the cost test on common random numbers with
+or the paper's one-point estimate; exact Cholesky or the paper's pull-back), the preconditioned,
+curvature-normalised or fixed step rule (any other is refused) with the Σ trust region, the polynomial-decay average, the cost test on common random numbers with
 halving retries, the revert on a diverged batch and the divergence stop with its trusted iterate.
 Per learner, as masks: a learner whose cost test rejects a step halves its own scale while the
 others move on; a learner that stops (divergence) or whose budget allows no further batch is
@@ -157,8 +158,8 @@ class PopulationSBRPGTrainer:
             and ``orthogonal`` included).
     """
 
-    def __init__(self, system: LQSystem | Sequence[LQSystem], *, budget: int = DEFAULT_BUDGET, seeds: Sequence[int], lr_K=None,
-                 lr_Sigma=None, radius=None, device=None, dtype: torch.dtype | None = None,
+    def __init__(self, system: LQSystem | Sequence[LQSystem], *, budget: int = DEFAULT_BUDGET, seeds: Sequence[int],
+                 lr_K=None, lr_Sigma=None, radius=None, device=None, dtype: torch.dtype | None = None,
                  compile: bool | None | str = "auto", K0=None,
                  Sigma0=None, history_every: int | None = None, **settings) -> None:
         if isinstance(seeds, (int, str)) or not hasattr(seeds, "__len__") or len(seeds) == 0:
@@ -453,8 +454,8 @@ class PopulationSBRPGTrainer:
         return eta_K, eta_Sigma
 
     def _update_curvature(self, go, M_hat) -> None:
-        """SBRPGTrainer._update_curvature for the learners of ``go``: M̄ ← M̄ + β(M̂ − M̄), V̄ ← (1−β)V̄ + β(M̂ − M̄)⊙(M̂ − M̄)
-        (M̄ = M̂ and V̄ = 0 at a learner's first)."""
+        """SBRPGTrainer._update_curvature for the learners of ``go``: M̄ ← M̄ + β(M̂ − M̄),
+        V̄ ← (1−β)V̄ + β(M̂ − M̄)⊙(M̂ − M̄) (M̄ = M̂ and V̄ = 0 at a learner's first)."""
         beta, first = self.settings["curvature_ema"], ~self.has_curvature[:, None, None]
         M_hat = torch.where(go[:, None, None], M_hat, 0.0)                 # a diverged learner's M̂ is not finite
         deviation = M_hat - self.curvature
