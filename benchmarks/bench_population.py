@@ -13,8 +13,10 @@ in the same process, ``torch.set_num_threads(--threads)`` (default 1):
 - ``kernel``: element-steps/s (batch × l / s, best of ``--repeats``, taking turns) at ``--batch``
   (default 65536), float32, of (a) just drawing the normals a rollout needs (the RNG floor), (b)
   drawing them and running :class:`~torch_lq.collectors.compiled.RolloutKernel` eagerly, (c) the same
-  compiled, (d) :meth:`RolloutKernel.columns` compiled (batch-last layout, the draws in place; compile
-  times printed apart).  Target: (d) ≥ 0.9 × (a).
+  compiled, (d) :meth:`RolloutKernel.columns` compiled on :meth:`RolloutKernel.draw_columns`' blocked
+  layout (compile times printed apart).  The floor is the faster of two shapes of the same
+  ``torch.randn`` (same count, dtype and generator): [B, ·] and draw_columns' [B/16, ·, 16].
+  Target: (d) ≥ 0.9 × (a).
 
 ``--device cuda`` runs both on the GPU (benchmarks/gpu_check.sh).  On a shared machine the
 timings are noisy: the functions take turns so that load falls on all alike.
@@ -90,7 +92,7 @@ def population_section(args, system: LQSystem, optimum, device: torch.device) ->
 
 
 def kernel_section(args, system: LQSystem, device: torch.device) -> None:
-    B, l, dtype = args.batch, 12, torch.float32
+    B, l, dtype, block = args.batch, 12, torch.float32, 16
     opts = dict(dtype=dtype, device=device)
     eager = RolloutKernel(system, horizon=l, gamma=system.gamma, tau=system.tau, dtype=dtype, device=device,
                           compile=False)
@@ -108,16 +110,17 @@ def kernel_section(args, system: LQSystem, device: torch.device) -> None:
         return (Z[:, :m] @ eager.initial_factor.mT, Z[:, m:m + l * n].unflatten(-1, (l, n)).movedim(-2, 0),
                 Z[:, m + l * n:].unflatten(-1, (l, d)).movedim(-2, 0))
 
-    def rng():
+    def rng():                                          # the floor: the normals of draw() (and of columns())
         torch.randn(B, width, generator=generator, **opts)
+
+    def rng_blocked():                                  # the same count, shape of draw_columns' one draw
+        torch.randn(B // block, width, block, generator=generator, **opts)
 
     def run(kernel):
         return lambda: kernel(*draw(), K, L)
 
-    def columns():                                     # the batch-last layout: draws land where they are used
-        Z = torch.randn(width, B, generator=generator, **opts)
-        compiled.columns(eager.initial_factor @ Z[:m], Z[m:m + l * n].view(l, n, B), Z[m + l * n:].view(l, d, B),
-                         K, L)
+    def columns():                                     # blocked batch-last layout: one sequential stream
+        compiled.columns(*compiled.draw_columns(B, generator, block=block), K, L)
 
     start = time.perf_counter()
     run(compiled)()
@@ -127,27 +130,31 @@ def kernel_section(args, system: LQSystem, device: torch.device) -> None:
     columns()
     _sync(device)
     compile_columns_s = time.perf_counter() - start
-    fns = {"rng": rng, "eager": run(eager), "compiled": run(compiled), "columns": columns}
+    fns = {"rng": rng, "rng_blocked": rng_blocked, "eager": run(eager), "compiled": run(compiled), "columns": columns}
     for fn in fns.values():
         fn()
-    best = {name: math.inf for name in fns}
+    times = {name: [] for name in fns}
     for _ in range(args.repeats):
         for name, fn in fns.items():
             _sync(device)
             start = time.perf_counter()
             fn()
             _sync(device)
-            best[name] = min(best[name], time.perf_counter() - start)
+            times[name].append(time.perf_counter() - start)
+    best = {name: min(t) for name, t in times.items()}
+    median = {name: statistics.median(t) for name, t in times.items()}
     rate = {name: B * l / t for name, t in best.items()}
     print(f"\nrollout kernel, paper system, batch {B}, l = {l}, float32, device {device}, "
-          f"torch.set_num_threads({args.threads}), best of {args.repeats}; compile: {compile_s:.1f} s "
-          f"[B, ·] layout, {compile_columns_s:.1f} s columns (backend {compiled.backend})\n")
+          f"torch.set_num_threads({args.threads}), best (median) of {args.repeats} taking turns; compile: "
+          f"{compile_s:.1f} s [B, ·] layout, {compile_columns_s:.1f} s columns (backend {compiled.backend}); "
+          f"RNG floor = one torch.randn of the {width} normals per rollout the kernels use, same generator\n")
     print("| RNG floor (el.-steps/s) | eager kernel + draws | compiled [B, ·] + draws | compiled columns + draws "
-          "| columns / RNG floor | compiled [B, ·] / RNG floor | eager / RNG floor | target |")
+          "| columns / RNG floor (median) | compiled [B, ·] / RNG floor | eager / RNG floor | target |")
     print("|---|---|---|---|---|---|---|---|")
-    print(f"| {rate['rng']:.3g} | {rate['eager']:.3g} | {rate['compiled']:.3g} | {rate['columns']:.3g} | "
-          f"{rate['columns'] / rate['rng']:.2f} | {rate['compiled'] / rate['rng']:.2f} | "
-          f"{rate['eager'] / rate['rng']:.2f} | ≥ 0.9 |")
+    floor = min(best["rng"], best["rng_blocked"])       # the faster of the two shapes of the same draw
+    print(f"| {B * l / floor:.3g} | {rate['eager']:.3g} | {rate['compiled']:.3g} | {rate['columns']:.3g} | "
+          f"{floor / best['columns']:.2f} ({median['rng_blocked'] / median['columns']:.2f}) | "
+          f"{floor / best['compiled']:.2f} | {floor / best['eager']:.2f} | ≥ 0.9 |")
 
 
 def main() -> None:

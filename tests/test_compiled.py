@@ -178,3 +178,58 @@ def test_compiled_columns_equal_eager(paper_system):
     got = kernel.columns(x0.mT, eps.transpose(1, 2), w.transpose(1, 2), K.permute(1, 2, 0), L.permute(1, 2, 0))
     for a, b in zip((got[0], *(v.permute(2, 0, 1) for v in got[1:])), want):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+
+
+def test_blocked_draws_give_the_batch_layout_rollouts(paper_system):
+    """draw_columns' blocked layout [·, B/k, k] through columns = __call__ on the same numbers in [l, B, ·]."""
+    l, B, k = 5, 48, 16
+    kernel = RolloutKernel(paper_system, horizon=l, gamma=0.7, tau=0.1, compile=False)
+    x0, eps, w = kernel.draw_columns(B, torch.Generator().manual_seed(3), block=k)
+    assert x0.shape == (1, B // k, k) and eps.shape == (l, 3, B // k, k) and w.shape == (l, kernel.noise_dim, B // k, k)
+    K, L = _policies(B, 3, 1)
+    want = kernel(x0.flatten(1).mT, eps.flatten(2).transpose(1, 2), w.flatten(2).transpose(1, 2), K, L)
+    got = kernel.columns(x0, eps, w, K.permute(1, 2, 0).unflatten(-1, (B // k, k)),
+                         L.permute(1, 2, 0).unflatten(-1, (B // k, k)))
+    for a, b in zip((got[0].flatten(), *(v.flatten(2).permute(2, 0, 1) for v in got[1:])), want):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+    with pytest.raises(ValueError, match="batch must be a multiple of block=16"):
+        kernel.draw_columns(40, torch.Generator())
+
+
+@pytest.mark.parametrize("layout", ["batch", "columns"])
+def test_an_infinite_cost_stays_infinite(layout, paper_system):
+    """float32, one step from x0 = 3e19: x0ᵀQx0 overflows to +inf (no NaN): f̂ and S are +inf, not finfo.max;
+    a NaN from a longer overflow is +inf as well."""
+    kernel = RolloutKernel(paper_system, horizon=1, gamma=0.5, tau=0.1, dtype=torch.float32, compile=False)
+    x0 = torch.tensor([[3e19], [1.0]])
+    eps, w = torch.zeros(1, 2, 3), torch.zeros(1, 2, 4)
+    K, L = torch.zeros(3, 1), torch.eye(3)
+    if layout == "batch":
+        f, S, W, _ = kernel(x0, eps, w, K, L)
+    else:
+        f, S, W, _ = kernel.columns(x0.mT, eps.transpose(1, 2), w.transpose(1, 2), K, L)
+        S, W = S.permute(2, 0, 1), W.permute(2, 0, 1)
+    assert f[0] == math.inf and S[0, 0, 0] == math.inf and torch.isfinite(f[1]) and not torch.isnan(W).any()
+    long = RolloutKernel(paper_system, horizon=60, gamma=0.5, tau=0.1, compile=False)
+    g = torch.Generator().manual_seed(0)
+    eps, w = torch.randn(60, 4, 3, generator=g, dtype=torch.float64), torch.randn(60, 4, 4, generator=g, dtype=torch.float64)
+    Kbig = torch.full((3, 1), 1e3, dtype=torch.float64)
+    f = long.columns(torch.ones(1, 4, dtype=torch.float64), eps.transpose(1, 2), w.transpose(1, 2), Kbig,
+                     torch.eye(3, dtype=torch.float64))[0]
+    assert (f == math.inf).all()
+
+
+def test_float32_columns_within_stated_tolerance(paper_system):
+    """The columns kernel in float32 (eager) against float64 on the same draws, at the optimum (l = 12)."""
+    l, B = 12, 4096
+    k64 = RolloutKernel(paper_system, horizon=l, gamma=paper_system.gamma, tau=paper_system.tau, compile=False)
+    k32 = RolloutKernel(paper_system, horizon=l, gamma=paper_system.gamma, tau=paper_system.tau, compile=False,
+                        dtype=torch.float32)
+    draws = k64.draw_columns(B, torch.Generator().manual_seed(8))
+    opt = exact.solve_riccati(paper_system)
+    L = torch.linalg.cholesky(opt.Sigma)
+    want = k64.columns(*draws, opt.K, L)
+    got = k32.columns(*(v.float() for v in draws), opt.K.float(), L.float())
+    assert got[0].dtype == torch.float32
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a.double(), b, rtol=FLOAT32_RTOL, atol=FLOAT32_RTOL * float(b.abs().max()))

@@ -23,7 +23,9 @@ Precision: float64 (the default of the library) or float32.  Compiled and eager 
 1e-15 relative in float64 (the compiler reorders sums); in float32 the rollout itself carries
 about 1e-7 relative error in f̂ on the paper's system (measured against float64 on the same draws at
 the optimal policy: median 1.4e-7, max 5.5e-7 over 4096 rollouts of l = 12; the mean over them
-agrees to 9e-8; ``tests/test_compiled.py`` checks 1e-5).
+agrees to 9e-8; ``tests/test_compiled.py`` checks 1e-5).  :meth:`RolloutKernel.columns`, which forms f̂
+from the discounted moments at the end, carries the same order: median 1.5e-7, max 1.1e-6 eagerly over
+65536 rollouts (median 5.5e-8, max 1.0e-6 compiled, with fused multiply-adds).
 That is far below the estimators' own noise, but it sets a floor on the accuracy a learner can
 reach: f̂-differences of antithetic pairs are computed from costs carrying ~1e-7·f̂ rounding.
 """
@@ -40,6 +42,11 @@ from torch_lq.envs import LQEnv
 
 __all__ = ["RolloutKernel", "rollout_sums", "rollout_sums_fused", "columns_function"]
 
+#: Inductor options of the compiled :func:`columns_function`: let gcc contract a·b + c into fused
+#: multiply-adds (inductor's default forbids it), a quarter fewer instructions in the loop; each
+#: contraction rounds once instead of twice (float64 compiled = eager stays within 1e-15 relative).
+_COLUMNS_OPTIONS = {"cpp.enable_floating_point_contract_flag": "fast"}
+
 
 def _accumulate(sums: tuple, g: torch.Tensor, stage: torch.Tensor, x: torch.Tensor, eps: torch.Tensor,
                 eye: torch.Tensor) -> tuple:
@@ -52,10 +59,11 @@ def _accumulate(sums: tuple, g: torch.Tensor, stage: torch.Tensor, x: torch.Tens
 
 
 def _finish(cost, S, W, E, batch: torch.Size, m: int, n: int) -> tuple[torch.Tensor, ...]:
-    """The sums at the full batch shape, an overflowed (NaN) rollout reported as +inf."""
-    inf = math.inf
-    return (cost.expand(batch).nan_to_num(nan=inf), S.expand(*batch, m, m).nan_to_num(nan=inf),
-            W.expand(*batch, n, m).nan_to_num(nan=inf), E.expand(*batch, n, n).clone())
+    """The sums at the full batch shape, an overflowed (NaN) rollout reported as +inf (±inf kept: the
+    default of ``nan_to_num`` would turn an infinite cost into the largest finite number)."""
+    clean = dict(nan=math.inf, posinf=math.inf, neginf=-math.inf)
+    return (cost.expand(batch).nan_to_num(**clean), S.expand(*batch, m, m).nan_to_num(**clean),
+            W.expand(*batch, n, m).nan_to_num(**clean), E.expand(*batch, n, n).clone())
 
 
 def _trajectory(xs: list) -> tuple[torch.Tensor]:
@@ -140,49 +148,88 @@ def columns_function(dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, d
     the compiler fuses into one vectorised loop.  The graph has about l·(m + n)²(1 + p + q) operations,
     so this suits small systems (the paper's: m = 1, n = 3).
 
-    Returns ``f(x0 [m, *b], ε [l, n, *b], noise [l, d, *b], K [n, m, *b] or [n, m], L [n, n, ...],
-    log_norm [*b] or []) -> (f̂ [*b], S [m, m, *b], W [n, m, *b], E [n, n, *b])``.
+    Per step it forms u, the next state and the discounted moments only (S and E from their upper
+    triangles); the cost comes from the moments at the end, by the same algebra as docs/theory.md §8.2:
+    f̂ = tr(Q S) + Σ_t γ^t u_tᵀRu_t − (τ/2) tr(Σ_t γ^t ε_t ε_tᵀ) − τ (Σ_t γ^t) log_norm, with
+    log_norm = Σ_i log|L_ii| + (n/2) log 2π.  The four outputs are views of one tensor that stacks the
+    entries just before the last batch dim, so with batch dims (B/k, k) (:meth:`RolloutKernel.draw_columns`)
+    the compiled loop writes them where it computes them.
+
+    Returns ``f(x0 [m, *b], ε [l, n, *b], noise [l, d, *b], K [n, m, *b] or [n, m], L [n, n, ...])
+    -> (f̂ [*b], S [m, m, *b], W [n, m, *b], E [n, n, *b])``; an overflowed (NaN) rollout has +inf in f̂, S, W.
     """
     m, n = Q.shape[0], R.shape[0]
-    pq = dynamics.shape[-1] // m - 1
+    pq, inputs_dim = dynamics.shape[-1] // m - 1, dynamics.shape[0]
     G, Qc, Rc, disc = dynamics.tolist(), Q.tolist(), R.tolist(), discount.tolist()
+    total = sum(disc)
 
-    def dot(coefs, values):
-        terms = [c * v for c, v in zip(coefs, values) if c != 0.0]
-        return sum(terms[1:], terms[0]) if terms else 0.0 * values[0]
+    def add(a, b):
+        return b if a is None else a if b is None else a + b
 
-    def run(x0, eps, noise, K, L, log_norm):
+    def times(c: float, v):
+        """c·v, None for c = 0 (a dropped term)."""
+        return None if c == 0.0 else v if c == 1.0 else c * v
+
+    def quad(M, v):
+        """vᵀMv over the upper triangle of M + Mᵀ (None when M = 0)."""
+        out = None
+        for a in range(len(v)):
+            for b in range(a, len(v)):
+                out = add(out, times(M[a][a] if a == b else M[a][b] + M[b][a], v[a] * v[b]))
+        return out
+
+    def next_state(x, u, w):
+        """x' = Σ_r (G_r0 + Σ_c w_c G_rc) input_r: each input's coefficient first, then one product."""
+        inputs, out = x + u + w[pq:], []
+        for j in range(m):
+            total_j = None
+            for r in range(inputs_dim):
+                coef = None
+                for c in range(1, 1 + pq):
+                    coef = add(coef, times(G[r][c * m + j], w[c - 1]))
+                coef = times(G[r][j], 1.0) if coef is None else coef if G[r][j] == 0.0 else coef + G[r][j]
+                total_j = add(total_j, None if coef is None else coef * inputs[r])
+            out.append(total_j if total_j is not None else 0.0 * x[0])
+        return out
+
+    def run(x0, eps, noise, K, L):
         x = [x0[j] for j in range(m)]
-        cost = None
-        S = [[None] * m for _ in range(m)]
-        W = [[None] * m for _ in range(n)]
-        E = [[None] * n for _ in range(n)]
-
-        def acc(old, new):
-            return new if old is None else old + new
+        uRu, S, W, E = None, {}, {}, {}
         for t, g in enumerate(disc):
             e = [eps[t, i] for i in range(n)]
             w = [noise[t, i] for i in range(noise.shape[1])]
             u = [sum((L[i, j] * e[j] for j in range(1, i + 1)), L[i, 0] * e[0]) - sum(
                 (K[i, j] * x[j] for j in range(1, m)), K[i, 0] * x[0]) for i in range(n)]
-            stage = sum(x[a] * dot(Qc[a], x) for a in range(m)) + sum(u[a] * dot(Rc[a], u) for a in range(n)) \
-                + tau * (-0.5 * sum(ei * ei for ei in e) - log_norm)
-            cost = acc(cost, g * stage)
+            gx, ge = [times(g, v) for v in x], [times(g, v) for v in e]
+            step = quad(Rc, u)
+            uRu = add(uRu, None if step is None else times(g, step))
             for a in range(m):
-                for b in range(m):
-                    S[a][b] = acc(S[a][b], g * x[a] * x[b])
+                for b in range(a, m):
+                    S[a, b] = add(S.get((a, b)), gx[a] * x[b])
             for a in range(n):
                 for b in range(m):
-                    W[a][b] = acc(W[a][b], g * e[a] * x[b])
-                for b in range(n):
-                    E[a][b] = acc(E[a][b], g * (e[a] * e[b] - (1.0 if a == b else 0.0)))
-            inputs = x + u + w[pq:]
-            x = [dot([G[r][j] for r in range(len(inputs))], inputs)
-                 + sum((w[c - 1] * dot([G[r][c * m + j] for r in range(len(inputs))], inputs) for c in range(1, 1 + pq)),
-                       0.0 * x[0]) for j in range(m)]
-        inf = math.inf
-        grid = lambda rows: torch.stack([torch.stack(r) for r in rows])       # noqa: E731
-        return (cost.nan_to_num(nan=inf), grid(S).nan_to_num(nan=inf), grid(W).nan_to_num(nan=inf), grid(E))
+                    W[a, b] = add(W.get((a, b)), e[a] * gx[b])
+                for b in range(a, n):
+                    E[a, b] = add(E.get((a, b)), ge[a] * e[b])
+            x = next_state(x, u, w)
+        sym = lambda M, a, b: M[a, b] if a <= b else M[b, a]                 # noqa: E731
+        log_norm = sum(L[i, i].abs().log() for i in range(n)) + 0.5 * n * math.log(2 * math.pi)
+        cost = uRu
+        for a in range(m):
+            for b in range(m):
+                cost = add(cost, times(Qc[a][b], sym(S, a, b)))
+        cost = cost - (0.5 * tau) * sum((E[a, a] for a in range(1, n)), E[0, 0]) - (tau * total) * log_norm
+        clean = lambda v: torch.where(v == v, v, math.inf)                     # noqa: E731 -- NaN as +inf
+        entries = ([clean(cost)] + [clean(sym(S, a, b)) for a in range(m) for b in range(m)]
+                   + [clean(W[a, b]) for a in range(n) for b in range(m)]
+                   + [sym(E, a, b) - total if a == b else sym(E, a, b) for a in range(n) for b in range(n)])
+        entries = torch.broadcast_tensors(*entries)
+        dim = max(0, entries[0].ndim - 1)
+        out = torch.stack(entries, dim=dim)
+
+        def block(start: int, rows: int, cols: int) -> torch.Tensor:
+            return out.narrow(dim, start, rows * cols).movedim(dim, 0).unflatten(0, (rows, cols))
+        return out.select(dim, 0), block(1, m, m), block(1 + m * m, n, m), block(1 + m * m + n * m, n, n)
     return run
 
 
@@ -247,8 +294,8 @@ class RolloutKernel:
         self._compiled = None if compile is False else torch.compile(rollout_sums_fused, fullgraph=True)
         self._columns = None if self.systems else columns_function(self.dynamics, self.Q, self.R, self.discount,
                                                                    self.tau)
-        self._columns_compiled = None if compile is False or self.systems else torch.compile(self._columns,
-                                                                                             fullgraph=True)
+        self._columns_compiled = None if compile is False or self.systems else torch.compile(
+            self._columns, fullgraph=True, options=_COLUMNS_OPTIONS)
 
     @property
     def noise_dim(self) -> int:
@@ -297,21 +344,36 @@ class RolloutKernel:
                              f"({matrices[0].shape[0]}), got batch dims {tuple(batch)}")
         return tuple(M.view(M.shape[0], *(1,) * (len(batch) - 1), *M.shape[1:]) for M in matrices)
 
+    def draw_columns(self, batch: int, generator: torch.Generator, *, block: int = 16) -> tuple[torch.Tensor, ...]:
+        """(x0 [m, batch/block, block], ε [l, n, ·, ·], noise [l, d, ·, ·]) for :meth:`columns`, from one
+        ``torch.randn(batch/block, m + l·(n + d), block)`` of ``generator`` (x0 = F z with F Fᵀ = X0).
+
+        The blocked layout keeps the draws of each block of ``block`` rollouts together in memory, so the
+        compiled loop (one vector of ``block`` rollouts per iteration; 16 float32 = one AVX-512 register)
+        reads its inputs in one sequential stream instead of one stream per noise coordinate."""
+        batch, block = V.check_int("batch", batch), V.check_int("block", block)
+        if batch % block:
+            raise ValueError(f"batch must be a multiple of block={block}, got batch={batch}")
+        m, n, d, l = self.env.state_dim, self.env.action_dim, self.noise_dim, self.horizon
+        Z = torch.randn(batch // block, m + l * (n + d), block, generator=generator, dtype=self.dtype,
+                        device=self.device).movedim(1, 0)
+        x0 = torch.tensordot(self.initial_factor, Z[:m], dims=1)
+        return x0, Z[m:m + l * n].unflatten(0, (l, n)), Z[m + l * n:].unflatten(0, (l, d))
+
     def columns(self, x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
                 L: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(f̂, S, W, E) in the batch-last layout (:func:`columns_function`): x0 [m, *b], ε [l, n, *b],
         noise [l, d, *b], K [n, m] or [n, m, *b], L [n, n] or [n, n, *b]; f̂ [*b], S [m, m, *b], W [n, m, *b],
-        E [n, n, *b].  For small systems with large batches (one vectorised loop when compiled);
-        compiled under the same rule as :meth:`__call__` (eager when compile=False or when it fails);
-        for a kernel of one system."""
+        E [n, n, *b] (views of one tensor).  For small systems with large batches (one vectorised loop
+        when compiled; fastest with the blocked batch dims of :meth:`draw_columns`); compiled under the
+        same rule as :meth:`__call__` (eager when compile=False or when it fails); for a kernel of one
+        system."""
         if self.systems is not None:
             raise ValueError("RolloutKernel.columns needs a kernel of one system (its matrices are constants)")
         if action_noise.shape[0] != self.horizon or noise.shape[0] != self.horizon:
             raise ValueError(f"action_noise and noise must have horizon={self.horizon} as dim 0, got "
                              f"{tuple(action_noise.shape)} and {tuple(noise.shape)}")
-        diag = torch.stack([L[i, i] for i in range(L.shape[0])])
-        log_norm = diag.abs().log().sum(0) + 0.5 * L.shape[0] * math.log(2 * math.pi)
-        args = (x0, action_noise, noise, K, L, log_norm)
+        args = (x0, action_noise, noise, K, L)
         if self._columns_compiled is not None:
             try:
                 with warnings.catch_warnings():
