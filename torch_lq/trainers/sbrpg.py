@@ -89,8 +89,13 @@ from torch_lq.trainers.common import (TrainResult, compare_settings, initial_pol
 __all__ = ["SBRPGTrainer", "train_sbrpg", "check_sbrpg", "DEFAULT_BUDGET", "default_horizon", "STEP_RULES", "DEFAULTS", "PAPER_SETTINGS",
            "HORIZON_TOLERANCE"]
 
-#: ``step_rule`` values: step sizes normalised by the estimated curvature, or fixed.
-STEP_RULES = ("normalized", "fixed")
+#: ``step_rule`` values: the K-step preconditioned by the damped inverse of the estimated curvature,
+#: step sizes normalised by its norm, or fixed.
+STEP_RULES = ("preconditioned", "normalized", "fixed")
+
+#: The smallest damping of the preconditioner, as a fraction of ‖M̄‖: no direction's step exceeds
+#: 1/MIN_DAMPING times the ``normalized`` rule's.
+MIN_DAMPING = 0.01
 
 #: The default horizon is the smallest l with γ^l ≤ this (l = 12 for γ = 0.5, 79 for γ = 0.9).
 HORIZON_TOLERANCE = 2.0 ** -12
@@ -157,7 +162,7 @@ class SBRPGTrainer:
     """
 
     def __init__(self, system: LQSystem, *, budget: int, rollouts: int = 100, horizon: int | None = None, radius=None,
-                 estimator: str = "two_point", pullback: str = "cholesky", step_rule: str = "normalized",
+                 estimator: str = "two_point", pullback: str = "cholesky", step_rule: str = "preconditioned",
                  lr_K: float = 0.5, lr_Sigma: float = 0.5, decay: float = 0.75, decay_start: int = 20,
                  averaging: float | None = 2.0, curvature_ema: float = 0.1, probe_rollouts: int | None = None,
                  max_increase: float = 0.25, max_retries: int = 10,
@@ -216,6 +221,7 @@ class SBRPGTrainer:
         self.stopped: str | None = None
         self.first_cost = math.nan         # the first measured cost: with the lowest, the cost's scale
         self.curvature: torch.Tensor | None = None
+        self.curvature_var: torch.Tensor | None = None
         self.previous: tuple[torch.Tensor, torch.Tensor] | None = None     # (K, Σ) before the last step
         self.K_avg, self.Sigma_avg = self.policy.K.detach().clone(), self.policy.Sigma.detach().clone()
 
@@ -320,25 +326,52 @@ class SBRPGTrainer:
         return (self.decay_start / (self.decay_start + self.iteration)) ** self.decay
 
     def _step_sizes(self, out, L: torch.Tensor) -> tuple[float, float]:
-        """(η₁, η₂) by the step rule, η₂ capped by the Σ trust region."""
+        """(η₁, η₂) by the step rule, η₂ capped by the Σ trust region; ``preconditioned`` also
+        multiplies ``K.grad`` by the damped inverse curvature (docs/theory.md §8.7)."""
         s = self._schedule()
         if self.step_rule == "fixed":
             eta_K, eta_Sigma = self.lr_K * s, self.lr_Sigma * s
         else:
-            M_hat = out["control_curvature"]
-            self.curvature = M_hat.clone() if self.curvature is None else \
-                self.curvature.lerp(M_hat, self.curvature_ema)
+            self._update_curvature(out["control_curvature"])
             g, l, tau = self.system.gamma, self.horizon, self.system.tau
-            norm_K = float(torch.linalg.matrix_norm(self.curvature, ord=2))
             norm_Sigma = max(float(torch.linalg.matrix_norm(L.mT @ self.curvature @ L, ord=2)), tau / 2)
-            eta_K = self.lr_K * s / norm_K if norm_K > 0 else 0.0
             eta_Sigma = self.lr_Sigma * s * (1 - g) / ((1 - g ** l) * norm_Sigma) if norm_Sigma > 0 else 0.0
+            if self.step_rule == "preconditioned":
+                K = self.policy.K
+                K.grad.copy_(self._damped_inverse_curvature() @ K.grad)
+                eta_K = self.lr_K * s
+            else:
+                norm_K = float(torch.linalg.matrix_norm(self.curvature, ord=2))
+                eta_K = self.lr_K * s / norm_K if norm_K > 0 else 0.0
         eig = torch.linalg.eigvalsh(L.mT @ out["grad_Sigma"] @ L)            # eigenvalues of Σ Ĝ
         if float(eig[-1]) > 0:
             eta_Sigma = min(eta_Sigma, 0.5 / float(eig[-1]))
         if float(eig[0]) < 0:
             eta_Sigma = min(eta_Sigma, 1.0 / -float(eig[0]))
         return eta_K, eta_Sigma
+
+    def _update_curvature(self, M_hat: torch.Tensor) -> None:
+        """M̄ ← (1−β)M̄ + βM̂ and V̄ ← (1−β)V̄ + β(M̂ − M̄)⊙(M̂ − M̄), the entrywise spread of M̂ about M̄."""
+        M_hat = (M_hat + M_hat.mT) / 2
+        if self.curvature is None:
+            self.curvature, self.curvature_var = M_hat.clone(), torch.zeros_like(M_hat)
+            return
+        deviation = M_hat - self.curvature
+        self.curvature = self.curvature + self.curvature_ema * deviation
+        self.curvature_var = self.curvature_var.lerp(deviation * deviation, self.curvature_ema)
+
+    def _damped_inverse_curvature(self) -> torch.Tensor:
+        """(M̄₊ + λI)⁻¹: M̄'s eigenvalues clipped at 0 plus λ, its standard error
+        λ = (β/(2−β))^½ ‖V̄^½‖_F (the spread of an exponential average of batches of spread V̄), at least
+        ``MIN_DAMPING`` ‖M̄‖.  The stiffest direction gets the ``normalized`` rule's step c₁s/‖M̄‖, a
+        direction of curvature w ≫ λ the Newton fraction c₁s/w."""
+        beta = self.curvature_ema
+        w, Q = torch.linalg.eigh(self.curvature)
+        top = float(w[-1].clamp_min(0))
+        damping = max(math.sqrt(beta / (2 - beta) * float(self.curvature_var.sum())), MIN_DAMPING * top)
+        if not damping > 0:
+            return torch.zeros_like(self.curvature)
+        return (Q / (w.clamp_min(0) + damping)) @ Q.mT
 
     def _safeguarded_step(self, K_old: torch.Tensor, L_old: torch.Tensor) -> float:
         """Propose, test, halve on rejection (module docstring, *Safeguards*); the scale of the step
@@ -395,7 +428,8 @@ class SBRPGTrainer:
         and the trainer's own state (step scale, curvature average, averages, trusted iterate).  A copy:
         nothing in it aliases the live parameters."""
         trainer = dict(iteration=self.iteration, probe_steps=self.probe_steps, scale=self.scale,
-                       rejected=self.rejected, curvature=self.curvature, previous=self.previous,
+                       rejected=self.rejected, curvature=self.curvature, curvature_var=self.curvature_var,
+                       previous=self.previous,
                        K_avg=self.K_avg, Sigma_avg=self.Sigma_avg, diverged_batches=self.diverged_batches,
                        trusted=self.trusted, stopped=self.stopped, first_cost=self.first_cost,
                        probe_rng=None if self.probe_env is None else self.probe_env.rng.get_state())
@@ -419,6 +453,7 @@ class SBRPGTrainer:
         self.iteration, self.probe_steps, self.scale, self.rejected = (int(t["iteration"]), int(t["probe_steps"]),
                                                                       float(t["scale"]), int(t["rejected"]))
         self.curvature = None if t["curvature"] is None else t["curvature"].clone()
+        self.curvature_var = None if t["curvature_var"] is None else t["curvature_var"].clone()
         self.previous = None if t["previous"] is None else tuple(x.clone() for x in t["previous"])
         self.K_avg, self.Sigma_avg = t["K_avg"].clone(), t["Sigma_avg"].clone()
         self.diverged_batches, self.stopped, self.first_cost = (int(t["diverged_batches"]), t["stopped"],
