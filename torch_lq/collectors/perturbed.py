@@ -102,23 +102,40 @@ def crn_blocks(estimator: str) -> int:
     return 4 if estimator == "two_point" else 2
 
 
-def sphere_perturbations(count: int, shape: Sequence[int], radius: float, *, generator: torch.Generator,
+def _draws(generator, shape: tuple, **opts) -> torch.Tensor:
+    """torch.randn(shape) from ``generator``, or stacked [S, *shape] from each of a sequence of S generators."""
+    if isinstance(generator, (list, tuple)):
+        return torch.stack([torch.randn(shape, generator=g, **opts) for g in generator])
+    return torch.randn(shape, generator=generator, **opts)
+
+
+def _radii(radius, trailing: int, dtype, device):
+    """``radius``, or a sequence of S radii as a tensor [S, 1, …] (``trailing`` ones) against [S, …]."""
+    if not isinstance(radius, (list, tuple)):
+        return radius
+    return torch.tensor(radius, dtype=dtype, device=device).view(-1, *(1,) * trailing)
+
+
+def sphere_perturbations(count: int, shape: Sequence[int], radius, *, generator,
                          dtype: torch.dtype = torch.float64, device=None,
                          lower_triangular: bool = False) -> torch.Tensor:
     """``count`` matrices [count, *shape] uniform on the Frobenius sphere of radius ``radius``.
 
     With ``lower_triangular=True`` the sphere is that of the subspace of lower-triangular n×n
     matrices (dimension n(n+1)/2), as for the perturbations V of the Cholesky factor.  A normalised
-    standard Gaussian is uniform on the sphere, so every draw comes from ``generator``.
+    standard Gaussian is uniform on the sphere, so every draw comes from ``generator``.  A sequence of
+    S generators (and a radius, or a sequence of S radii) gives [S, count, *shape]: element s is what
+    generator s alone gives.
     """
-    Z = torch.randn(count, *shape, generator=generator, dtype=dtype, device=device)
+    Z = _draws(generator, (count, *shape), dtype=dtype, device=device)
     if lower_triangular:
         Z = Z.tril()
-    norms = Z.flatten(1).norm(dim=1).clamp_min(torch.finfo(dtype).tiny)
-    return Z * (radius / norms).view(-1, *(1,) * len(shape))
+    norms = Z.flatten(-len(shape)).norm(dim=-1).clamp_min(torch.finfo(dtype).tiny)
+    # r/‖Z‖ as r·(1/‖Z‖), what a float r over a tensor computes, so that radii per generator give the same bits
+    return Z * (norms.reciprocal() * _radii(radius, 1, dtype, device)).view(*norms.shape, *(1,) * len(shape))
 
 
-def orthogonal_perturbations(count: int, shape: Sequence[int], radius: float, *, generator: torch.Generator,
+def orthogonal_perturbations(count: int, shape: Sequence[int], radius, *, generator,
                              dtype: torch.dtype = torch.float64, device=None,
                              lower_triangular: bool = False) -> torch.Tensor:
     """``count`` matrices [count, *shape] of Frobenius norm ``radius`` in orthogonal blocks (docs/theory.md §8).
@@ -130,7 +147,8 @@ def orthogonal_perturbations(count: int, shape: Sequence[int], radius: float, *,
     matrix is uniform on the sphere, as in :func:`sphere_perturbations`, and each estimate term stays
     unbiased, while a block's directions do not repeat: the two-point estimate Σ_i ⟨g, U_i⟩U_i of a
     full block is d/r²·g exactly.  The two halves are independent so that an estimate cross-fitted
-    between the even and the odd pairs (the loss's control variates) stays unbiased.
+    between the even and the odd pairs (the loss's control variates) stays unbiased.  A sequence of S
+    generators (and radii) gives [S, count, *shape] as :func:`sphere_perturbations` (one batched QR).
     """
     if lower_triangular:
         rows, cols = torch.tril_indices(shape[-2], shape[-1], device=device)
@@ -140,17 +158,18 @@ def orthogonal_perturbations(count: int, shape: Sequence[int], radius: float, *,
 
     def frames(k: int) -> torch.Tensor:
         """k rows: ⌈k/dim⌉ Haar-random orthogonal dim×dim matrices (one batched QR), stacked, cut to k."""
-        Q, R = torch.linalg.qr(torch.randn(-(-k // dim), dim, dim, generator=generator, dtype=dtype, device=device))
+        Q, R = torch.linalg.qr(_draws(generator, (-(-k // dim), dim, dim), dtype=dtype, device=device))
         Q = Q * torch.sgn(R.diagonal(dim1=-2, dim2=-1)).unsqueeze(-2)
-        return Q.mT.reshape(-1, dim)[:k]
+        return Q.mT.reshape(*Q.shape[:-3], -1, dim)[..., :k, :]
 
-    flat = torch.empty(count, dim, dtype=dtype, device=device)
-    flat[0::2], flat[1::2] = frames((count + 1) // 2), frames(count // 2)
-    flat = radius * flat
+    lead = (len(generator),) if isinstance(generator, (list, tuple)) else ()
+    flat = torch.empty(*lead, count, dim, dtype=dtype, device=device)
+    flat[..., 0::2, :], flat[..., 1::2, :] = frames((count + 1) // 2), frames(count // 2)
+    flat = _radii(radius, 2, dtype, device) * flat
     if not lower_triangular:
-        return flat.view(count, *shape)
-    out = torch.zeros(count, *shape, dtype=dtype, device=device)
-    out[:, rows, cols] = flat
+        return flat.view(*lead, count, *shape)
+    out = torch.zeros(*lead, count, *shape, dtype=dtype, device=device)
+    out[..., rows, cols] = flat
     return out
 
 
