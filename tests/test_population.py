@@ -111,16 +111,35 @@ def test_history_rows_and_result_fields(paper_system):
     assert results[0].relative_error < history[0]["rel_error"]
 
 
-def test_one_point_paper_settings_and_float32_run(paper_system):
+def test_one_point_paper_settings(paper_system):
     from torch_lq.trainers.sbrpg import PAPER_SETTINGS
     paper = train_population(paper_system, seeds=[0, 1, 2, 3], budget=100_000, **PAPER_SETTINGS)
     solo = [train_sbrpg(paper_system, seed=seed, budget=100_000, **PAPER_SETTINGS) for seed in range(4)]
     ratio = statistics.median(r.relative_error for r in paper) / statistics.median(r.relative_error for r in solo)
     assert 1 / 1.5 < ratio < 1.5 and [r.env_steps for r in paper] == [r.env_steps for r in solo]
+
+
+def test_float32_estimates_equal_float64_on_the_same_draws_and_a_float32_run_converges(monkeypatch, paper_system):
+    """On one batch's draws (float64, cast), the float32 population's estimates (pathwise fits included) equal
+    the float64 ones to float32 rounding amplified by the antithetic differences (1e-3 of each estimate's
+    norm); a float32 run
+    reaches the float64 runs' accuracy class (the medians of 4 seeds of either vary by 2-3× between seed sets,
+    so the run is checked against a bound, not against the float64 median)."""
+    t64 = PopulationSBRPGTrainer(paper_system, seeds=[0, 1], budget=10 ** 6)
+    t32 = PopulationSBRPGTrainer(paper_system, seeds=[0, 1], budget=10 ** 6, dtype=torch.float32)
+    mask = [True, True]
+    draws = t64._perturbations(mask), t64._noise(mask, t64.M, 1, 0)
+    monkeypatch.setattr(t64, "_perturbations", lambda mask: draws[0])
+    monkeypatch.setattr(t64, "_noise", lambda *args: draws[1])
+    monkeypatch.setattr(t32, "_perturbations", lambda mask: tuple(v.float() for v in draws[0]))
+    monkeypatch.setattr(t32, "_noise", lambda *args: tuple(v.float() for v in draws[1]))
+    want, got = t64._estimates(mask), t32._estimates(mask)
+    for name in ("cost", "direction_K", "grad_Sigma", "curvature"):       # per learner, relative to its norm
+        a, b = getattr(got, name).double().reshape(2, -1), getattr(want, name).reshape(2, -1)
+        assert ((a - b).norm(dim=1) <= 1e-3 * b.norm(dim=1)).all(), (name, (a - b).norm(dim=1) / b.norm(dim=1))
     f32 = train_population(paper_system, seeds=[0, 1, 2, 3], budget=200_000, dtype=torch.float32)
-    f64 = train_population(paper_system, seeds=[0, 1, 2, 3], budget=200_000)
-    ratio = statistics.median(r.relative_error for r in f32) / statistics.median(r.relative_error for r in f64)
-    assert f32[0].K.dtype == torch.float64 and 0.5 < ratio < 2
+    assert f32[0].K.dtype == torch.float64 and all(r.admissible for r in f32)
+    assert statistics.median(r.relative_error for r in f32) < 1e-4
 
 
 def test_refusals(paper_system):

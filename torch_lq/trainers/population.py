@@ -282,14 +282,12 @@ class PopulationSBRPGTrainer:
         n, m, M = self.K.shape[-2], self.K.shape[-1], self.M
         opts = dict(dtype=self.dtype, device=self.device)
         draw = orthogonal_perturbations if self.settings["orthogonal"] else sphere_perturbations
-        U, V = [], []
-        for s, (on, gen) in enumerate(zip(mask, self._generators)):
-            if not on:
-                U.append(torch.zeros(M, n, m, **opts)), V.append(torch.zeros(M, n, n, **opts))
-                continue
-            U.append(draw(M, (n, m), self._radii[s][0], generator=gen[1], **opts))
-            V.append(draw(M, (n, n), self._radii[s][1], generator=gen[1], lower_triangular=True, **opts))
-        return torch.stack(U), torch.stack(V)
+        rows = [s for s, on in enumerate(mask) if on]           # each learner's own generator, one batched draw
+        generators = [self._generators[s][1] for s in rows]
+        U, V = torch.zeros(self.S, M, n, m, **opts), torch.zeros(self.S, M, n, n, **opts)
+        U[rows] = draw(M, (n, m), [self._radii[s][0] for s in rows], generator=generators, **opts)
+        V[rows] = draw(M, (n, n), [self._radii[s][1] for s in rows], generator=generators, lower_triangular=True, **opts)
+        return U, V
 
     # ------------------------------------------------------------------ the estimator
     def _estimates(self, active: list[bool]) -> _Estimates:
