@@ -22,7 +22,7 @@ in the same process, ``torch.set_num_threads(--threads)`` (default 1):
 timings are noisy: the functions take turns so that load falls on all alike.
 
     python benchmarks/bench_population.py [--section population kernel] [--budget 1e6] [--learners 8 64]
-        [--seeds 8] [--batch 65536] [--device cpu] [--threads 1] [--repeats 10]
+        [--seeds 8] [--batch 65536] [--device cpu] [--threads 1] [--repeats 10] [--rounds 1]
 """
 from __future__ import annotations
 
@@ -48,39 +48,43 @@ def _sync(device: torch.device) -> None:
 def population_section(args, system: LQSystem, optimum, device: torch.device) -> None:
     budget = int(args.budget)
 
-    def timed(S: int):
-        start = time.perf_counter()
-        results = train_population(system, budget=budget, seeds=list(range(S)), device=device, optimum=optimum,
-                                   dtype=args.dtype, compile=args.compile)
+    def clocked(fn) -> tuple[float, float, object]:
+        """(wall, CPU time of this process, result): on a shared machine the CPU time (one thread) is what
+        the run would take alone, the wall what it took under the load."""
+        wall, cpu = time.perf_counter(), time.process_time()
+        out = fn()
         _sync(device)
-        return time.perf_counter() - start, results
+        return time.perf_counter() - wall, time.process_time() - cpu, out
 
-    def baselines() -> tuple[float, float, list]:
-        one, results = timed(1)
-        start = time.perf_counter()
-        train_sbrpg(system, budget=budget, seed=0, optimum=optimum)
-        return one, time.perf_counter() - start, results
+    def population_run(S: int):
+        return train_population(system, budget=budget, seeds=list(range(S)), device=device, optimum=optimum,
+                                dtype=args.dtype, compile=args.compile)
 
-    first = baselines()                            # the one-learner baselines before and after the populations:
-    walls, population = {}, {}                     # under a varying load, the smaller of each is used
-    for S in args.learners:
-        walls[S], population[S] = timed(S)
-    second = baselines()
-    one, single_wall, one_results = min(first[0], second[0]), min(first[1], second[1]), first[2]
+    # --rounds rounds of (one learner, the populations, one learner again); the smallest of each kind used
+    best: dict = {}
+    results = {}
+    for _ in range(args.rounds):
+        for S in [0, 1, *args.learners, 0, 1]:
+            fn = (lambda: train_sbrpg(system, budget=budget, seed=0, optimum=optimum)) if S == 0 else \
+                (lambda S=S: population_run(S))
+            wall, cpu, results[S] = clocked(fn)
+            old = best.get(S, (math.inf, math.inf))
+            best[S] = (min(old[0], wall), min(old[1], cpu))
     print(f"paper system, budget {budget:.3g} env steps per learner, {args.dtype}, device {device}, "
-          f"torch.set_num_threads({args.threads}); one learner (before / after the populations): population S=1 "
-          f"{first[0]:.2f} / {second[0]:.2f} s, train_sbrpg {first[1]:.2f} / {second[1]:.2f} s (the smaller used)\n")
-    print("| learners | wall (s) | × population S=1 | × train_sbrpg | env steps/s (all learners) "
-          "| median rel. error | target |")
-    print("|---|---|---|---|---|---|---|")
-    print(f"| 1 | {one:.2f} | 1.00 | {one / single_wall:.2f} | {budget / one:.3g} "
-          f"| {one_results[0].relative_error:.2e} | |")
-    for S, wall in walls.items():
-        results = population[S]
+          f"torch.set_num_threads({args.threads}), smallest of {args.rounds} round(s) (one learner timed before "
+          f"and after the populations); one learner = train_sbrpg: {best[0][0]:.2f} s wall, {best[0][1]:.2f} s CPU\n")
+    print("| learners | wall (s) | CPU (s) | × train_sbrpg (wall) | × train_sbrpg (CPU) | × population S=1 (CPU) "
+          "| env steps/s (wall, all learners) | median rel. error | target |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for S in [1, *args.learners]:
+        (wall, cpu), pool = best[S], results[S]
         target = {8: "≤ 2.5×", 64: "≤ 8×"}.get(S, "")
-        steps = sum(r.env_steps for r in results)
-        print(f"| {S} | {wall:.2f} | {wall / one:.2f} | {wall / single_wall:.2f} | {steps / wall:.3g} "
-              f"| {statistics.median(r.relative_error for r in results):.2e} | {target} |")
+        steps = sum(r.env_steps for r in pool)
+        print(f"| {S} | {wall:.2f} | {cpu:.2f} | {wall / best[0][0]:.2f} | {cpu / best[0][1]:.2f} | "
+              f"{cpu / best[1][1]:.2f} | {steps / wall:.3g} | {statistics.median(r.relative_error for r in pool):.2e} "
+              f"| {target} |")
+    population = {S: results[S] for S in args.learners}
+    one_results = results[1]
     if args.seeds:
         single = [train_sbrpg(system, budget=budget, seed=seed, optimum=optimum).relative_error
                   for seed in range(args.seeds)]
@@ -170,6 +174,7 @@ def main() -> None:
                         help="population's rollout kernel (auto: compile on CUDA only)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--rounds", type=int, default=1, help="population section: rounds, the smallest wall used")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     args.dtype = torch.float32 if args.float32 else torch.float64
