@@ -12,12 +12,14 @@ The dynamics and stage reward are
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import _make_compatible_policy
 
 from torch_lq import _validation as V
 from torch_lq.linalg import psd_factor
@@ -30,6 +32,55 @@ NOISE_LAWS = ("gaussian", "rademacher")
 
 #: The integer dtype of the same width in which the ``state`` entry holds x bit for bit.
 _STATE_STORAGE = {torch.float64: torch.int64, torch.float32: torch.int32}
+
+#: Batches of at least this many trajectories step through the compiled step when ``compile=None``.
+COMPILE_MIN_BATCH = 16384
+
+
+def _advance(x: torch.Tensor, u: torch.Tensor, noise: torch.Tensor, diverged: torch.Tensor, G: torch.Tensor,
+             reward_matrix: torch.Tensor, threshold: float) -> tuple[torch.Tensor, ...]:
+    """One guarded step of docs/theory.md §1 on flat batches, unrolled over the (small) matrix dims so that
+    ``torch.compile`` fuses it into one loop: the arithmetic of :meth:`LQEnv.step_tensors` (G = the packed
+    dynamics, −blockdiag(Q, R)) and of ``LQEnv._step``'s divergence guard.
+
+    x [B, m], u [B, n], noise [B, p + q + m_W], diverged [B, 1] (bool) → (x' [B, m] (x where diverged), a copy
+    of x' for the observation, reward [B, 1] (−inf where diverged), diverged' [B, 1], and two 0-d flags: a
+    newly diverged row whose state, resp. action, was not finite)."""
+    m, n, k = x.shape[-1], u.shape[-1], G.shape[0]
+    pq = G.shape[1] // m - 1
+    inputs = [x[:, j] for j in range(m)] + [u[:, i] for i in range(n)] + [noise[:, j] for j in range(pq, k - m - n + pq)]
+    w = [noise[:, c] for c in range(pq)]
+    columns = []
+    for j in range(m):
+        total = None
+        for r in range(k):
+            coef = G[r, j]
+            for c in range(pq):
+                coef = coef + w[c] * G[r, (c + 1) * m + j]
+            total = coef * inputs[r] if total is None else total + coef * inputs[r]
+        columns.append(total)
+    x_next = torch.stack(columns, -1)
+    reward = None
+    for a in range(m + n):
+        row = sum((reward_matrix[a, b] * inputs[b] for b in range(1, m + n)), reward_matrix[a, 0] * inputs[0])
+        reward = row * inputs[a] if reward is None else reward + row * inputs[a]
+    bad = (x_next.abs() <= threshold).all(-1, keepdim=True).logical_not() | diverged   # NaN counts as bad
+    fresh = bad & diverged.logical_not()
+    bad_state = (fresh & torch.isfinite(x).all(-1, keepdim=True).logical_not()).any()
+    bad_action = (fresh & torch.isfinite(u).all(-1, keepdim=True).logical_not()).any()
+    x_next = torch.where(bad, x, x_next)
+    return (x_next, x_next.clone(), torch.where(bad, -math.inf, reward.unsqueeze(-1)), bad, bad_state,
+            bad_action)
+
+
+_COMPILED_ADVANCE = []      # the torch.compile wrapper of _advance, made on first use (one for all environments)
+
+
+def _compiled_advance():
+    if not _COMPILED_ADVANCE:
+        _COMPILED_ADVANCE.append(torch.compile(_advance, dynamic=True, fullgraph=True,
+                                               options={"cpp.enable_floating_point_contract_flag": "fast"}))
+    return _COMPILED_ADVANCE[0]
 
 
 class LQEnv(EnvBase):
@@ -51,6 +102,12 @@ class LQEnv(EnvBase):
             and every ``action_noise`` draw (they are drawn for B/k and repeated).  With a 2M
             batch and k = 2, trajectories i and i + M are an antithetic pair on common random
             numbers: identical when their policies are identical.
+        compile_step: True (``_step``'s arithmetic and divergence guard run as one loop compiled with
+            ``torch.compile``; a compiler failure raises), False (eager), or None (default: compiled for
+            batches of at least :data:`COMPILE_MIN_BATCH` trajectories, where it pays for its seconds of
+            compilation, with an automatic eager fallback; :attr:`step_backend` says which path steps,
+            :attr:`compile_error` why the fallback was taken).  Compiled and eager steps agree to
+            rounding (about 1e-16 relative in float64); ``step_tensors`` stays eager.
 
     Keys (``*bs`` = ``batch_size``):
 
@@ -115,12 +172,13 @@ class LQEnv(EnvBase):
 
     def __init__(self, system: LQSystem, *, batch_size: Sequence[int] | torch.Size = (), seed: int | None = 0,
                  device=None, dtype: torch.dtype | None = None, noise: str = "gaussian",
-                 common_random_numbers: int = 1) -> None:
+                 common_random_numbers: int = 1, compile_step: bool | None = None) -> None:
         if not isinstance(system, LQSystem):
             raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
         if dtype is not None:
             V.check_float_dtype(dtype)
         V.check_choice("noise", noise, NOISE_LAWS)
+        V.check_choice("compile_step", compile_step, (None, True, False))
         device = torch.device(device) if device is not None else system.device
         super().__init__(batch_size=batch_size, device=device)
         self._check_crn(common_random_numbers, self.batch_size, "batch_size")
@@ -134,6 +192,10 @@ class LQEnv(EnvBase):
                         "action": torch.Size((*bs, self.action_dim)), "diverged": torch.Size((*bs, 1))}
         self._make_spec()
         self.set_seed(seed)
+        self._compile_step = compile_step
+        self.step_backend = "inductor" if compile_step or (compile_step is None and bs.numel() >= COMPILE_MIN_BATCH) \
+            else "eager"
+        self.compile_error: str | None = None
 
     # ------------------------------------------------------------------ construction
     @staticmethod
@@ -297,7 +359,12 @@ class LQEnv(EnvBase):
         x, diverged = self._read_state(tensordict)
         u = tensordict.get("action", None)
         self._check_input("action", u, "the input u")
-        x_next, reward = self.step_tensors(x, u, self.draw_noise())
+        noise = self.draw_noise()
+        if self.step_backend == "inductor" and diverged is not None:
+            out = self._compiled_step(x, u, noise, diverged)
+            if out is not None:
+                return out
+        x_next, reward = self.step_tensors(x, u, noise)
         bad = (x_next.abs() <= self._threshold).all(-1, keepdim=True).logical_not_()   # NaN counts as bad
         if diverged is not None:
             bad.logical_or_(diverged)
@@ -307,13 +374,42 @@ class LQEnv(EnvBase):
             reward = reward.masked_fill(bad, -math.inf)
         return self._output(x_next, diverged=bad, reward=reward)
 
+    def _compiled_step(self, x: torch.Tensor, u: torch.Tensor, noise: torch.Tensor,
+                       diverged: torch.Tensor) -> TensorDict | None:
+        """``_step``'s arithmetic and divergence guard as one compiled loop (:func:`_advance`); None where
+        compilation failed and ``compile`` is automatic (then :attr:`step_backend` is "eager" and
+        :attr:`compile_error` says why)."""
+        m = self.state_dim
+        flat = (x.reshape(-1, m), u.reshape(-1, self.action_dim), noise.reshape(-1, noise.shape[-1]),
+                diverged.reshape(-1, 1))
+        try:
+            with warnings.catch_warnings():      # torch's own deprecation notices while compiling are not ours
+                warnings.simplefilter("ignore", DeprecationWarning)
+                x_next, observation, reward, bad, bad_state, bad_action = _compiled_advance()(
+                    *flat, self.dynamics_matrix, self.reward_matrix, self._threshold)
+        except Exception as err:                 # noqa: BLE001 -- any compiler failure; re-raised unless automatic
+            if self._compile_step is True:
+                raise
+            self.step_backend = "eager"
+            self.compile_error = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+            return None
+        for key, flag, value in (("state", bad_state, x), ("action", bad_action, u)):
+            if flag:
+                raise ValueError(f"{key!r} has NaN or infinite entries; LQEnv needs a finite {key} of shape "
+                                 f"{tuple(value.shape)}")
+        shape = self._shapes
+        return self._output(x_next.view(shape["state"]), diverged=bad.view(shape["diverged"]),
+                            reward=reward.view(shape["diverged"]), observation=observation.view(shape["state"]))
+
     def _output(self, x: torch.Tensor, **entries: torch.Tensor) -> TensorDict:
-        """The step/reset output: ``state`` (x's bits), ``observation`` (a copy of x for the agent),
-        a fresh ``action_noise``, ``entries``, and done = terminated = False (two tensors)."""
+        """The step/reset output: ``state`` (x's bits), ``observation`` (a copy of x for the agent, unless
+        ``entries`` has one), a fresh ``action_noise``, ``entries``, and done = terminated = False (two tensors)."""
         flag = self._shapes["diverged"]
         done = torch.zeros(flag, dtype=torch.bool, device=self.device)
         terminated = torch.zeros(flag, dtype=torch.bool, device=self.device)
-        return TensorDict(dict(entries, state=x.view(self._state_dtype), observation=x.clone(),
+        observation = entries.pop("observation", None)
+        return TensorDict(dict(entries, state=x.view(self._state_dtype),
+                               observation=x.clone() if observation is None else observation,
                                action_noise=self.draw_action_noise(), done=done, terminated=terminated),
                           batch_size=self.batch_size, device=self.device)
 
@@ -337,6 +433,63 @@ class LQEnv(EnvBase):
             x0 = given.clone()
         diverged = torch.zeros(self._shapes["diverged"], dtype=torch.bool, device=self.device)
         return self._output(x0, diverged=diverged)
+
+    # ------------------------------------------------------------------ rollout
+    def rollout(self, max_steps: int, policy=None, callback=None, **kwargs) -> TensorDictBase:
+        """``EnvBase.rollout``, with a lean loop where TorchRL's per-step bookkeeping has nothing to do.
+
+        For this environment ``EnvBase.step`` reduces to ``_step`` plus ``td.set("next", …)`` (the
+        outputs already have the spec's shapes and both done keys) and ``maybe_reset`` never resets
+        (done is always False), so with a policy, no callback and the default device, action and
+        truncation options the loop calls ``policy``, :meth:`_step` and TorchRL's own ``_step_mdp``
+        and stacks as TorchRL does: the same tensordict, key for key and bit for bit.  Any other
+        call (and a subclass that overrides ``_step``, ``step`` or ``step_mdp``) goes to
+        ``EnvBase.rollout``.
+        """
+        if not self._lean_rollout(policy, callback, kwargs):
+            return super().rollout(max_steps, policy, callback, **kwargs)
+        policy = _make_compatible_policy(policy, self.observation_spec, env=self, fast_wrap=True,
+                                         trust_policy=kwargs.get("trust_policy", False))
+        td = self.reset(kwargs.get("tensordict"), set_state=kwargs.get("set_state"))
+        steps = []
+        for i in range(max_steps):
+            out = policy(td)
+            if out is not td:
+                td.update(out)
+            td.set("next", self._step(td))
+            steps.append(td)
+            if i < max_steps - 1:
+                td = self._step_mdp(td)
+        contiguous = kwargs.get("return_contiguous", False)
+        if contiguous is None:
+            contiguous = not self._has_dynamic_specs
+        dim = len(self.batch_size)
+        result = torch.stack(steps, dim) if contiguous else LazyStackedTensorDict.maybe_dense_stack(steps, dim)
+        result.refine_names(..., "time")
+        return result
+
+    _LEAN_KEYWORDS = {"break_when_any_done", "break_when_all_done", "return_contiguous", "tensordict", "set_state",
+                      "trust_policy", "auto_reset", "auto_cast_to_device", "storing_device", "out", "set_truncated"}
+
+    def _lean_rollout(self, policy, callback, kwargs: dict) -> bool:
+        """Whether :meth:`rollout` may take its lean loop (see there)."""
+        if policy is None or callback is not None or not set(kwargs) <= self._LEAN_KEYWORDS:
+            return False
+        if not kwargs.get("auto_reset", True) or kwargs.get("auto_cast_to_device") or kwargs.get("set_truncated") \
+                or kwargs.get("out") is not None:
+            return False
+        if kwargs.get("break_when_any_done") and kwargs.get("break_when_all_done"):
+            return False                                    # EnvBase.rollout raises for it
+        storing = kwargs.get("storing_device")
+        if storing is not None and torch.device(storing) != self.device:
+            return False
+        cls = type(self)
+        if cls._step is not LQEnv._step or cls.step is not EnvBase.step or cls.step_mdp is not EnvBase.step_mdp:
+            return False
+        return (not self.run_type_checks and self._post_step_mdp_hooks is None
+                and "_compiled_step_and_maybe_reset" not in self.__dict__
+                and not self.__dict__.get("_torchrl_native_autoreset", False)
+                and list(self.done_keys) == ["done", "terminated"] and list(self.reward_keys) == ["reward"])
 
     def __repr__(self) -> str:
         return (f"LQEnv(state_dim={self.state_dim}, action_dim={self.action_dim}, batch_size={tuple(self.batch_size)}, "
