@@ -1,28 +1,35 @@
-"""Element-steps per second of LQEnv rollouts on the paper's system (issue 3's benchmark).
+"""Element-steps per second of LQEnv rollouts on the paper's system (issues 3 and 14's benchmark).
 
 Three ways to produce the same data (x_t, u_t, r_t, log π(u_t|x_t) for t < T, policy u = −Kx + Lε):
 
-- ``env.rollout``: ``LQEnv.rollout(T, GaussianLinearPolicy, break_when_any_done=False)`` under no_grad;
+- ``env.rollout``: ``LQEnv.rollout(T, GaussianLinearPolicy, break_when_any_done=False)`` under no_grad
+  (its step compiled at batch ≥ ``COMPILE_MIN_BATCH``, eager below);
 - ``step_tensors``: a loop over the environment's pure-tensor step and its draw_* methods;
-- ``plain``: the reference, a plain torch loop written out below with no torch_lq code.
+- the reference, a bare torch loop written out below with no torch_lq code: in float64 ``plain_loop``
+  (issue 3's), in float32 ``minimal_loop`` (issue 14's: one draw per step, the ``u @ D`` layout, only
+  x, u, r, log π stored).
 
-Prints a markdown table: element-steps/s (batch × steps / s, best of ``--repeats``, the three
-taking turns so that a shared machine's load falls on all alike), µs per step, and the ratios
-(env.rollout / step_tensors isolates TorchRL's cost: both run the same arithmetic).
-Targets: env.rollout ≥ 0.8 × plain at batch 65536 and at most 150 µs/step of overhead at batch 1.
+Prints a markdown table per dtype: element-steps/s (batch × steps / s, best of ``--repeats``, the
+three taking turns so that a shared machine's load falls on all alike; the ratio of medians in
+brackets), µs per step, and the ratios (env.rollout / step_tensors isolates TorchRL's cost).
+Targets: float64 env.rollout ≥ 0.8 × plain at batch 65536 and at most 150 µs/step of overhead at
+batch 1; float32 env.rollout ≥ 0.95 × the minimal loop at batch 65536.
 
-Usage: ``python benchmarks/bench_env.py [--threads 1] [--steps 25] [--repeats 15]``
+Usage: ``python benchmarks/bench_env.py [--threads 1] [--steps 25] [--repeats 15] [--dtypes float64 float32]``
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import statistics
 import time
 
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torch_lq.envs import LQEnv
+from torch_lq.envs.lq import COMPILE_MIN_BATCH
 from torch_lq.modules import GaussianLinearPolicy
 from torch_lq.system import LQSystem
 
@@ -56,6 +63,34 @@ def plain_loop(system: LQSystem, K: torch.Tensor, L: torch.Tensor, batch: int, s
                 log_prob=torch.stack(lps, 1))
 
 
+def minimal_loop(system: LQSystem, K: torch.Tensor, L: torch.Tensor, batch: int, steps: int,
+                 generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """The float32 reference of issue 14: the same dynamics as a minimal bare loop in the system's dtype:
+    one draw per step (ε_t and w_t together), every product in the ``u @ D`` layout (matrices
+    transposed and stacked once, outside the loop), and storage of only what ``env.rollout`` also
+    returns (x, u, r, log π)."""
+    A, B, C, D, Q, R = system.A, system.B, system.C, system.D, system.Q, system.R
+    m, n, p, q = A.shape[0], B.shape[1], C.shape[0], D.shape[0]
+    Gx = torch.cat([A, *C]).mT.contiguous()                    # x @ Gx = [Ax, C_1x, …, C_px]      [m, (1+p)m]
+    Gu = torch.cat([B, *D]).mT.contiguous()                    # u @ Gu = [Bu, D_1u, …, D_qu]      [n, (1+q)m]
+    Kt, Lt = (-K).mT.contiguous(), L.mT.contiguous()
+    half = torch.full((n,), -0.5, dtype=A.dtype)
+    log_norm = L.diagonal().log().sum() + 0.5 * n * math.log(2 * math.pi)
+    x = torch.randn(batch, m, generator=generator, dtype=A.dtype) @ torch.linalg.cholesky(system.X0).mT
+    xs, us, rs, lps = [], [], [], []
+    for _ in range(steps):
+        z = torch.randn(batch, n + p + q, generator=generator, dtype=A.dtype)
+        eps, w = z[:, :n], z[:, n:]
+        u = x @ Kt + eps @ Lt
+        X, U = (x @ Gx).view(batch, 1 + p, m), (u @ Gu).view(batch, 1 + q, m)
+        x_next = X[:, 0] + U[:, 0] + (w[:, None, :p] @ X[:, 1:]).squeeze(1) + (w[:, None, p:] @ U[:, 1:]).squeeze(1)
+        xs.append(x), us.append(u), rs.append(-((x @ Q) * x).sum(-1) - ((u @ R) * u).sum(-1))
+        lps.append((eps * eps) @ half - log_norm)
+        x = x_next
+    return dict(observation=torch.stack(xs, 1), action=torch.stack(us, 1), reward=torch.stack(rs, 1),
+                log_prob=torch.stack(lps, 1))
+
+
 def step_tensors_loop(env: LQEnv, K: torch.Tensor, L: torch.Tensor, steps: int) -> dict[str, torch.Tensor]:
     """The same rollout through LQEnv's pure-tensor API (draw_* and step_tensors)."""
     n = K.shape[0]
@@ -73,18 +108,19 @@ def step_tensors_loop(env: LQEnv, K: torch.Tensor, L: torch.Tensor, steps: int) 
                 log_prob=torch.stack(lps, -1))
 
 
-def best_times(fns: dict, repeats: int) -> dict[str, float]:
-    """Best wall time of each function; the functions take turns, so that a shared machine's
-    load falls on all of them alike."""
-    for fn in fns.values():                                # warm-up
+def timings(fns: dict, repeats: int) -> dict[str, list[float]]:
+    """Wall times of each function over ``repeats`` turns (after one warm-up call each, which also
+    compiles the environment's step at large batches); the functions take turns, so that a shared
+    machine's load falls on all of them alike."""
+    for fn in fns.values():
         fn()
-    best = {name: math.inf for name in fns}
+    times = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
             start = time.perf_counter()
             fn()
-            best[name] = min(best[name], time.perf_counter() - start)
-    return best
+            times[name].append(time.perf_counter() - start)
+    return times
 
 
 def main() -> None:
@@ -94,41 +130,51 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=15,
                         help="timed repetitions, best kept (default 15; five times as many for batch ≤ 1024)")
     parser.add_argument("--batches", type=int, nargs="+", default=list(BATCHES))
+    parser.add_argument("--dtypes", nargs="+", choices=["float64", "float32"], default=["float64", "float32"])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    system = LQSystem.paper()
-    K = torch.tensor([[0.02], [0.04], [0.06]], dtype=torch.float64)
-    Sigma = 0.05 * torch.eye(3, dtype=torch.float64)
-    L = torch.linalg.cholesky(Sigma)
-    policy = GaussianLinearPolicy(K=K, Sigma=Sigma)
     T = args.steps
+    print(f"paper system (m=1, n=3, p=1, q=3), T={T} steps, best (median) of {args.repeats} "
+          f"({5 * args.repeats} for batch ≤ 1024), torch.set_num_threads({args.threads}), torch {torch.__version__}, "
+          f"load average {os.getloadavg()[0]:.2f} at the start\n")
+    for name in args.dtypes:
+        dtype = getattr(torch, name)
+        system = LQSystem.paper().to(dtype=dtype)
+        K = torch.tensor([[0.02], [0.04], [0.06]], dtype=dtype)
+        Sigma = 0.05 * torch.eye(3, dtype=dtype)
+        L = torch.linalg.cholesky(Sigma)
+        policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype)
+        reference, label = (plain_loop, "plain loop") if dtype == torch.float64 else (minimal_loop, "minimal loop")
+        print(f"\n{name}: reference = the {label}; env.rollout steps compiled at batch ≥ {COMPILE_MIN_BATCH}\n")
+        print(f"| batch | {label} (steps·b/s) | step_tensors loop | env.rollout | step backend | "
+              f"env.rollout / {label} (median) | env.rollout / step_tensors | {label} µs/step "
+              f"| env.rollout µs/step | overhead µs/step | first rollout (s) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        for batch in args.batches:
+            env = LQEnv(system, batch_size=(batch,), seed=0)
+            generator = torch.Generator().manual_seed(0)
 
-    print(f"paper system (m=1, n=3, p=1, q=3), float64, T={T} steps, best of {args.repeats} "
-          f"({5 * args.repeats} for batch ≤ 1024), "
-          f"torch.set_num_threads({args.threads}), torch {torch.__version__}\n")
-    print("| batch | plain loop (steps·b/s) | step_tensors loop | env.rollout | step_tensors / plain "
-          "| env.rollout / plain | env.rollout / step_tensors | plain µs/step | env.rollout µs/step "
-          "| overhead µs/step |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for batch in args.batches:
-        env = LQEnv(system, batch_size=(batch,), seed=0)
-        generator = torch.Generator().manual_seed(0)
+            def rollout():
+                with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+                    env.rollout(T, policy, break_when_any_done=False)
 
-        def rollout():
-            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-                env.rollout(T, policy, break_when_any_done=False)
+            def tensors():
+                with torch.no_grad():
+                    step_tensors_loop(env, K, L, T)
 
-        def tensors():
-            with torch.no_grad():
-                step_tensors_loop(env, K, L, T)
-
-        best = best_times({"plain": lambda: plain_loop(system, K, L, batch, T, generator),
-                           "tensors": tensors, "env": rollout}, args.repeats * (5 if batch <= 1024 else 1))
-        t_plain, t_tensor, t_env = best["plain"], best["tensors"], best["env"]
-        rate = lambda t: batch * T / t                                       # noqa: E731
-        print(f"| {batch} | {rate(t_plain):.3g} | {rate(t_tensor):.3g} | {rate(t_env):.3g} "
-              f"| {t_plain / t_tensor:.2f} | {t_plain / t_env:.2f} | {t_tensor / t_env:.2f} | {1e6 * t_plain / T:.0f} "
-              f"| {1e6 * t_env / T:.0f} | {1e6 * (t_env - t_plain) / T:.0f} |")
+            start = time.perf_counter()
+            rollout()
+            first = time.perf_counter() - start
+            times = timings({"ref": lambda: reference(system, K, L, batch, T, generator), "tensors": tensors,
+                             "env": rollout}, args.repeats * (5 if batch <= 1024 else 1))
+            best = {key: min(v) for key, v in times.items()}
+            med = {key: statistics.median(v) for key, v in times.items()}
+            rate = lambda t: batch * T / t                                       # noqa: E731
+            print(f"| {batch} | {rate(best['ref']):.3g} | {rate(best['tensors']):.3g} | {rate(best['env']):.3g} "
+                  f"| {env.step_backend} | {best['ref'] / best['env']:.2f} ({med['ref'] / med['env']:.2f}) "
+                  f"| {best['tensors'] / best['env']:.2f} | {1e6 * best['ref'] / T:.0f} | {1e6 * best['env'] / T:.0f} "
+                  f"| {1e6 * (best['env'] - best['ref']) / T:.0f} | {first:.1f} |")
+    print(f"\nload average {os.getloadavg()[0]:.2f} at the end")
 
 
 if __name__ == "__main__":
