@@ -62,8 +62,8 @@ def test_sbrpg_horizon_1_on_an_open_loop_unstable_system_exits_3_with_its_json(c
 
 
 def test_sbrpg_budget_below_one_batch_is_refused_naming_the_smallest(capsys):
-    assert_refused(capsys, "the smallest budget that works is 4800", "train", "paper", "--algo", "sbrpg",
-                   "--budget", "4000")
+    assert_refused(capsys, "the smallest budget that works is 2800", "train", "paper", "--algo", "sbrpg",
+                   "--budget", "2000")
 
 
 @pytest.mark.parametrize("seed", ["-1", "1e23", "1.5", str(2 ** 63)])

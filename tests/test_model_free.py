@@ -106,8 +106,8 @@ def test_horizon_1_on_an_open_loop_unstable_system_reports_inadmissible():
 
 
 def test_budget_below_one_batch_is_refused(paper_system):
-    with pytest.raises(ValueError, match="smallest budget that works is 4800"):
-        train_sbrpg(paper_system, budget=4799)
+    with pytest.raises(ValueError, match="smallest budget that works is 2800"):     # 4·M·l, M = 100, l = 7
+        train_sbrpg(paper_system, budget=2799)
 
 
 def test_a_normal_run_is_not_stopped(paper_system):

@@ -196,7 +196,8 @@ class TestTrainer:
         assert max(step for _, _, step in logger.calls) == result.env_steps
 
     def test_default_horizon(self):
-        assert default_horizon(0.5) == 12 and default_horizon(0.9) == 79
+        assert default_horizon(0.5) == 7 and default_horizon(0.9) == 47
+        assert default_horizon(0.5, 2.0 ** -12) == 12 and default_horizon(0.9, 2.0 ** -12) == 79
 
     @staticmethod
     def _trajectory(trainer, iterations):

@@ -97,8 +97,11 @@ STEP_RULES = ("preconditioned", "normalized", "fixed")
 #: 1/MIN_DAMPING times the ``normalized`` rule's.
 MIN_DAMPING = 0.01
 
-#: The default horizon is the smallest l with γ^l ≤ this (l = 12 for γ = 0.5, 79 for γ = 0.9).
-HORIZON_TOLERANCE = 2.0 ** -12
+#: The default horizon is the smallest l with γ^l ≤ this (l = 7 for γ = 0.5, 47 for γ = 0.9; docs/theory.md
+#: §4.2).  Minimising the l-step cost exactly misses f* by a relative 5e-8 (paper's system, l = 7) and
+#: 8e-8–2e-7 (issue 15's 4×2, 8×4, 16×8, l = 47), below every target; the earlier 2⁻¹² (l = 12, 79) cost
+#: 1.7× the environment steps per batch for a bias (1e-10) no budget could see.
+HORIZON_TOLERANCE = 2.0 ** -7
 
 #: The paper's Algorithm 1 as printed: one-point estimates, the paper's Σ pull-back ½L⁻¹ĝ_L, constant
 #: step sizes, r = 0.1, the last iterate, no cost test (the Σ trust region and the NaN guard stay on).
@@ -109,10 +112,10 @@ PAPER_SETTINGS = dict(estimator="one_point", pullback="paper", step_rule="fixed"
                       radius=0.1, decay=0.0, averaging=None, probe_rollouts=0, orthogonal=False)
 
 
-def default_horizon(gamma: float) -> int:
-    """The smallest l with γ^l ≤ :data:`HORIZON_TOLERANCE` (the truncation then shifts f's minimiser by
-    a relative cost of order γ^{2l})."""
-    return max(1, math.ceil(math.log(HORIZON_TOLERANCE) / math.log(gamma) - 1e-9))
+def default_horizon(gamma: float, tolerance: float = HORIZON_TOLERANCE) -> int:
+    """The smallest l with γ^l ≤ ``tolerance`` (the truncation then shifts f's minimiser by a relative
+    cost of order γ^{2l}, in practice far below it: :data:`HORIZON_TOLERANCE`)."""
+    return max(1, math.ceil(math.log(tolerance) / math.log(gamma) - 1e-9))
 
 
 def _check_int(name: str, value, *, low: int = 1) -> int:

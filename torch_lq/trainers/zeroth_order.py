@@ -43,7 +43,7 @@ ZO_DEFAULTS = dict(budget=1_000_000, horizon=None, rollouts=None, radius=1e-3, l
 
 def default_horizon(gamma: float) -> int:
     """SB-RPG's rule γ^l ≤ 2⁻¹² for γ < 1; :data:`UNDISCOUNTED_HORIZON` at γ = 1 (docs/theory.md §4, §11)."""
-    return UNDISCOUNTED_HORIZON if gamma == 1 else discounted_horizon(gamma)
+    return UNDISCOUNTED_HORIZON if gamma == 1 else discounted_horizon(gamma, 2.0 ** -12)
 
 
 class ZerothOrderLearner:
