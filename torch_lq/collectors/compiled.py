@@ -155,8 +155,9 @@ def columns_function(dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, d
     entries just before the last batch dim, so with batch dims (B/k, k) (:meth:`RolloutKernel.draw_columns`)
     the compiled loop writes them where it computes them.
 
-    Returns ``f(x0 [m, *b], ε [l, n, *b], noise [l, d, *b], K [n, m, *b] or [n, m], L [n, n, ...])
-    -> (f̂ [*b], S [m, m, *b], W [n, m, *b], E [n, n, *b])``; an overflowed (NaN) rollout has +inf in f̂, S, W.
+    Returns ``f(x0 [m, *b], ε [l, n, *b], noise [l, d, *b], K [n, m, *b] or [n, m], L [n, n, ...], states=False)
+    -> (f̂ [*b], S [m, m, *b], W [n, m, *b], E [n, n, *b])``; an overflowed (NaN) rollout has +inf in f̂, S, W;
+    ``states``: also the trajectory x_0 … x_l [l + 1, m, *b] (as computed, NaN included).
     """
     m, n = Q.shape[0], R.shape[0]
     pq, inputs_dim = dynamics.shape[-1] // m - 1, dynamics.shape[0]
@@ -192,9 +193,10 @@ def columns_function(dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, d
             out.append(total_j if total_j is not None else 0.0 * x[0])
         return out
 
-    def run(x0, eps, noise, K, L):
+    def run(x0, eps, noise, K, L, states=False):
         x = [x0[j] for j in range(m)]
         uRu, S, W, E = None, {}, {}, {}
+        xs = [x]
         for t, g in enumerate(disc):
             e = [eps[t, i] for i in range(n)]
             w = [noise[t, i] for i in range(noise.shape[1])]
@@ -212,6 +214,7 @@ def columns_function(dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, d
                 for b in range(a, n):
                     E[a, b] = add(E.get((a, b)), ge[a] * e[b])
             x = next_state(x, u, w)
+            xs.append(x)
         sym = lambda M, a, b: M[a, b] if a <= b else M[b, a]                 # noqa: E731
         log_norm = sum(L[i, i].abs().log() for i in range(n)) + 0.5 * n * math.log(2 * math.pi)
         cost = uRu
@@ -229,7 +232,11 @@ def columns_function(dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, d
 
         def block(start: int, rows: int, cols: int) -> torch.Tensor:
             return out.narrow(dim, start, rows * cols).movedim(dim, 0).unflatten(0, (rows, cols))
-        return out.select(dim, 0), block(1, m, m), block(1 + m * m, n, m), block(1 + m * m + n * m, n, n)
+        sums = (out.select(dim, 0), block(1, m, m), block(1 + m * m, n, m), block(1 + m * m + n * m, n, n))
+        if not states:
+            return sums
+        flat = [v.expand(entries[0].shape) for state in xs for v in state]
+        return sums + (torch.stack(flat).unflatten(0, (len(xs), m)),)
     return run
 
 
@@ -361,19 +368,19 @@ class RolloutKernel:
         return x0, Z[m:m + l * n].unflatten(0, (l, n)), Z[m + l * n:].unflatten(0, (l, d))
 
     def columns(self, x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
-                L: torch.Tensor) -> tuple[torch.Tensor, ...]:
+                L: torch.Tensor, *, states: bool = False) -> tuple[torch.Tensor, ...]:
         """(f̂, S, W, E) in the batch-last layout (:func:`columns_function`): x0 [m, *b], ε [l, n, *b],
         noise [l, d, *b], K [n, m] or [n, m, *b], L [n, n] or [n, n, *b]; f̂ [*b], S [m, m, *b], W [n, m, *b],
-        E [n, n, *b] (views of one tensor).  For small systems with large batches (one vectorised loop
-        when compiled; fastest with the blocked batch dims of :meth:`draw_columns`); compiled under the
-        same rule as :meth:`__call__` (eager when compile=False or when it fails); for a kernel of one
-        system."""
+        E [n, n, *b] (views of one tensor); ``states``: also the trajectory x_0 … x_l [l + 1, m, *b].  For
+        small systems with large batches (one vectorised loop when compiled; fastest with the blocked batch
+        dims of :meth:`draw_columns`); compiled under the same rule as :meth:`__call__` (eager when
+        compile=False or when it fails); for a kernel of one system."""
         if self.systems is not None:
             raise ValueError("RolloutKernel.columns needs a kernel of one system (its matrices are constants)")
         if action_noise.shape[0] != self.horizon or noise.shape[0] != self.horizon:
             raise ValueError(f"action_noise and noise must have horizon={self.horizon} as dim 0, got "
                              f"{tuple(action_noise.shape)} and {tuple(noise.shape)}")
-        args = (x0, action_noise, noise, K, L)
+        args = (x0, action_noise, noise, K, L, states)
         if self._columns_compiled is not None:
             try:
                 with warnings.catch_warnings():
