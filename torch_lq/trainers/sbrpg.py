@@ -7,26 +7,32 @@ K ← K − η₁ ĝ_K Ŝ⁻¹, Σ ← Σ − η₂ Σ Ĝ Σ.  Around it, everyt
 (the system's matrices are used to simulate the environment and, in the history rows, to report
 the exact cost; never to choose a step):
 
-- **Step sizes normalised by estimated curvature** (``step_rule="normalized"``, default).  The
-  K-step behaves like K ← K − 2η₁E_K and is a guaranteed descent step for η₁ < 1/‖M_K‖
-  (docs/theory.md §6.1); the Σ-step is stable while η₂(1−γ^l)/(1−γ)·λ_max(ΣM_K) stays below 1.  M_K is
-  estimated from the same rollouts, from the Σ-gradient estimate itself:
+- **The K-step preconditioned by the estimated curvature** (``step_rule="preconditioned"``, default;
+  docs/theory.md §8.7).  The K-step behaves like K ← K − 2η₁E_K and is a guaranteed descent step for
+  η₁ < 1/‖M_K‖ (docs/theory.md §6.1); the Σ-step is stable while η₂(1−γ^l)/(1−γ)·λ_max(ΣM_K) stays
+  below 1.  M_K is estimated from the same rollouts, from the Σ-gradient estimate itself:
   M̂ = (1−γ)/(1−γ^l)·Ĝ + (τ/2)Σ⁻¹ (SBRPGLoss's ``control_curvature``), smoothed by an
-  exponential moving average M̄.  Then
+  exponential moving average M̄, whose entrywise spread V̄ (an average of (M̂ − M̄)²) gives its
+  standard error λ.  Then
 
-      η₁ = c₁ s_t / ‖M̄‖₂,     η₂ = c₂ s_t (1−γ) / ((1−γ^l) · max(‖Lᵀ M̄ L‖₂, τ/2)),
+      K ← K − c₁ s_t (M̄₊ + λI)⁻¹ ĝ_K Ŝ⁻¹,     η₂ = c₂ s_t (1−γ) / ((1−γ^l) · max(‖Lᵀ M̄ L‖₂, τ/2)),
 
-  with c₁ = ``lr_K``, c₂ = ``lr_Sigma`` (default ½: near the optimum both steps then contract the
-  error by about ½ per iteration) and the decay s_t = (t₀/(t₀+t))^α (α = ``decay`` = 0.75,
-  t₀ = ``decay_start`` = 20 iterations).  ``step_rule="fixed"``: η₁ = c₁ s_t, η₂ = c₂ s_t.
+  (M̄₊: M̄ with its eigenvalues clipped at 0; λ ≥ ``MIN_DAMPING``·‖M̄‖), with c₁ = ``lr_K``,
+  c₂ = ``lr_Sigma`` (default ½: near the optimum both steps then contract the error by about ½ per
+  iteration, in every direction of K whose curvature is well above λ: the IPO step K − M⁻¹E_K at
+  c₁s_t = ½) and the decay s_t = (t₀/(t₀+t))^α (α = ``decay`` = 0.75, t₀ = ``decay_start`` = 20
+  iterations).  ``step_rule="normalized"`` (the default before issue 15's second round) takes
+  η₁ = c₁ s_t / ‖M̄‖₂ for every direction, so the soft directions of M_K (curvature 8–30× below the
+  stiffest on the 16×8 system) converge that much slower; ``step_rule="fixed"``: η₁ = c₁ s_t, η₂ = c₂ s_t.
+- **Horizon** l = :func:`default_horizon` (γ^l ≤ 2⁻⁷: 7 at γ = 0.5, 47 at γ = 0.9): the exact minimiser
+  of the l-step cost is within a relative 5e-8–2e-7 of f* on the benchmark systems, and a shorter
+  rollout is a cheaper batch (2⁻¹², the earlier rule, cost 1.7× the steps per batch).
 - **Variance reduction**: antithetic pairs on common random numbers (``two_point``) in orthogonal
   blocks of directions (``orthogonal``, default; :func:`~torch_lq.collectors.perturbed.orthogonal_perturbations`)
   with the loss's pathwise control variates (``control_variates="pathwise"``, the default for
-  ``two_point``; :mod:`torch_lq.objectives.pathwise_cv`).  Issue 15's measurements (seeded random
-  systems, median of seeds 0–4, 10⁷ steps): 16×8 2.4e-3 (the earlier defaults: 2.3e-2, seed 0), 8×4
-  2.1e-4 (7e-4), 4×2 8.8e-6 (6e-5) (the
-  transient is several times shorter: the orthogonal blocks remove most of the direction-sampling
-  noise while the gradient is large, the control variates most of the dynamics noise near the optimum).
+  ``two_point``; :mod:`torch_lq.objectives.pathwise_cv`): the orthogonal blocks remove most of the
+  direction-sampling noise while the gradient is large, the control variates most of the dynamics noise
+  near the optimum.  Issue 15's measurements are in ``benchmarks/bench_sbrpg.py`` and the README.
   ``control_variates="noise"`` and ``orthogonal=False`` are the earlier defaults.
 - **Iterate averaging** beats the noise floor of the last iterate: the returned policy is the
   polynomial-decay (Polyak–Ruppert) average θ̄_t = (1 − w_t) θ̄_{t−1} + w_t θ_t, w_t = (q+1)/(t+q)
@@ -137,8 +143,9 @@ class SBRPGTrainer:
         radius: r (r₁ = r₂) or (r₁, r₂) (default: 0.02 for two_point, 0.1 for one_point).
         estimator: ``"two_point"`` or ``"one_point"``.
         pullback: ``"cholesky"`` or ``"paper"``.
-        step_rule: ``"normalized"`` or ``"fixed"``.
-        lr_K, lr_Sigma: c₁, c₂ (normalized: fractions of the curvature-normalised step; fixed: η₁, η₂).
+        step_rule: ``"preconditioned"``, ``"normalized"`` or ``"fixed"``.
+        lr_K, lr_Sigma: c₁, c₂ (preconditioned/normalized: fractions of the curvature-normalised step;
+            fixed: η₁, η₂).
         decay, decay_start: α and t₀ of the decay s_t = (t₀/(t₀+t))^α (decay = 0: constant).
         averaging: q of the polynomial-decay average, or None to return the last iterate.
         curvature_ema: weight β of each new M̂ in the moving average M̄.
