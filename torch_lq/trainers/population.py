@@ -215,7 +215,7 @@ class PopulationSBRPGTrainer:
         self.curvature, self.curvature_var = torch.zeros_like(self.Sigma_avg), torch.zeros_like(self.Sigma_avg)
         self.has_curvature = zeros(torch.bool)
         self.previous_K, self.previous_L, self.has_previous = self.K.clone(), self.L.clone(), zeros(torch.bool)
-        self.pathwise = None
+        self.pathwise, self._buffers = None, {}
         if self.settings["control_variates"] == "pathwise":      # SBRPGLoss's fits, one per learner
             self.lags = loss.lags
             self.pathwise = pair_control_variates(*self.K.shape[-2:], lags=loss.lags, forget=loss.pathwise_K.forget,
@@ -260,22 +260,44 @@ class PopulationSBRPGTrainer:
     # ------------------------------------------------------------------ random draws
     def _noise(self, mask: list[bool], count: int, blocks: int, which: int,
                only: bool = False) -> tuple[torch.Tensor, ...]:
-        """x0 [S, blocks, count, m], ε [l, S, blocks, count, n], noise [l, S, blocks, count, d] from each
-        learner's generator ``which`` (zeros for learners not in ``mask``; ``only``: the learners of
-        ``mask`` alone, in place of S)."""
+        """x0 [m, S, blocks, count], ε [l, n, S, blocks, count], noise [l, d, S, blocks, count] (the kernel's
+        batch-last layout, :meth:`RolloutKernel.columns`) from one ``randn(m + l·(n + d), blocks·count)`` of each
+        learner's generator ``which`` (zeros for learners not in ``mask``; ``only``: the learners of ``mask``
+        alone, in place of S).  The full-width draw goes into one buffer kept between iterations."""
         m, n, d, l = self.K.shape[-1], self.K.shape[-2], self.kernel.noise_dim, self.l
         width = m + l * (n + d)
-        opts = dict(dtype=self.dtype, device=self.device)
-        zero = torch.zeros(blocks * count, width, **opts)
         rows = [s for s, on in enumerate(mask) if on or not only]
-        Z = torch.stack([torch.randn(blocks * count, width, generator=self._generators[s][which], **opts) if mask[s]
-                         else zero for s in rows])
-        Z = Z.view(Z.shape[0], blocks, count, width)
+        shape = (len(rows), width, blocks * count)
+        Z = self._buffers.get(shape) if len(rows) == self.S else None
+        if Z is None:
+            Z = torch.empty(shape, dtype=self.dtype, device=self.device)
+            if len(rows) == self.S:
+                self._buffers[shape] = Z
+        for i, s in enumerate(rows):
+            if mask[s]:
+                torch.randn(shape[1:], generator=self._generators[s][which], out=Z[i])
+            else:
+                Z[i].zero_()
         factor = self.kernel.initial_factor                                 # [m, m], or [S, m, m] per learner
-        x0 = Z[..., :m] @ (factor if self.systems is None else factor[rows].unsqueeze(1)).mT
-        eps = Z[..., m:m + l * n].unflatten(-1, (l, n)).movedim(-2, 0)
-        noise = Z[..., m + l * n:].unflatten(-1, (l, d)).movedim(-2, 0)
+        x0 = (factor if self.systems is None else factor[rows]) @ Z[:, :m]
+        Z = Z.unflatten(-1, (blocks, count))
+        x0 = x0.unflatten(-1, (blocks, count)).movedim(1, 0)
+        eps = Z[:, m:m + l * n].unflatten(1, (l, n)).movedim(0, 2)
+        noise = Z[:, m + l * n:].unflatten(1, (l, d)).movedim(0, 2)
         return x0, eps, noise
+
+    def _rollout(self, x0, eps, noise, K, L, *, states: bool = False, systems=None) -> tuple[torch.Tensor, ...]:
+        """The kernel on :meth:`_noise`'s draws for gains K [S, b, M, n, m], L [S, b, M, n, n]; (f̂, S, W, E[,
+        trajectory]) in the batch layout of :meth:`RolloutKernel.__call__` (views).  One shared system:
+        :meth:`RolloutKernel.columns` (elementwise over the batch, a third of the batched-matmul form's time
+        eagerly); one system per learner: ``__call__`` on views of the same draws."""
+        if self.systems is not None:
+            x0, eps, noise = x0.movedim(0, -1), eps.movedim(1, -1), noise.movedim(1, -1)
+            return self.kernel(x0, eps, noise, K, L, states=states, systems=systems)
+        K, L = (v.permute(3, 4, 0, 1, 2).contiguous() for v in (K, L))
+        out = self.kernel.columns(x0, eps, noise, K, L, states=states)
+        f, sums = out[0], [v.permute(2, 3, 4, 0, 1) for v in out[1:4]]
+        return (f, *sums, out[4].movedim(1, -1)) if states else (f, *sums)
 
     def _perturbations(self, mask: list[bool]) -> tuple[torch.Tensor, torch.Tensor]:
         """(U [S, M, n, m], V [S, M, n, n]) on each learner's spheres (zeros outside ``mask``)."""
@@ -300,8 +322,8 @@ class PopulationSBRPGTrainer:
         dL = torch.stack([zL, zL, V, -V] if two else [zL, V], 1)
         x0, eps, noise = self._noise(active, self.M, 1 if two else 2, 0)
         pathwise = self.pathwise is not None
-        out = self.kernel(x0, eps, noise, self.K[:, None, None] + dK, self.L[:, None, None] + dL, states=pathwise)
-        extra = dict(trajectory=out[4], action_noise=eps, update=torch.tensor(active, device=self.device)) \
+        out = self._rollout(x0, eps, noise, self.K[:, None, None] + dK, self.L[:, None, None] + dL, states=pathwise)
+        extra = dict(trajectory=out[4], action_noise=eps.movedim(1, -1), update=torch.tensor(active, device=self.device)) \
             if pathwise else {}
         return self.estimate(*out[:4], U, V, **extra)
 
@@ -518,7 +540,7 @@ class PopulationSBRPGTrainer:
         x0, eps, noise = self._noise(mask, self.P, 1, 2, only=True)
         K = torch.stack([K_old[idx], K_new[idx]], 1)[:, :, None]
         L = torch.stack([L_old[idx], L_new[idx]], 1)[:, :, None]
-        f = self.kernel(x0, eps, noise, K, L, systems=None if self.systems is None else idx)[0]
+        f = self._rollout(x0, eps, noise, K, L, systems=None if self.systems is None else idx)[0]
         increase = (f[:, 1] - f[:, 0]).mean(-1)
         passed = torch.isfinite(increase) & (increase <= self.settings["max_increase"] * f[:, 0].abs().mean(-1))
         return torch.zeros_like(test).index_put_((idx,), passed)
