@@ -448,7 +448,7 @@ class LQEnv(EnvBase):
         call (and a subclass that overrides ``_step``, ``step`` or ``step_mdp``) goes to
         ``EnvBase.rollout``.
         """
-        if not self._lean_rollout(policy, callback, kwargs):
+        if not isinstance(max_steps, int) or max_steps < 1 or not self._lean_rollout(policy, callback, kwargs):
             return super().rollout(max_steps, policy, callback, **kwargs)
         policy = _make_compatible_policy(policy, self.observation_spec, env=self, fast_wrap=True,
                                          trust_policy=kwargs.get("trust_policy", False))
@@ -466,9 +466,47 @@ class LQEnv(EnvBase):
         if contiguous is None:
             contiguous = not self._has_dynamic_specs
         dim = len(self.batch_size)
-        result = torch.stack(steps, dim) if contiguous else LazyStackedTensorDict.maybe_dense_stack(steps, dim)
+        result = self._stack_steps(steps, dim)
+        if result is None:
+            result = torch.stack(steps, dim) if contiguous else LazyStackedTensorDict.maybe_dense_stack(steps, dim)
         result.refine_names(..., "time")
         return result
+
+    def _stack_steps(self, steps: list, dim: int) -> TensorDict | None:
+        """The lean loop's steps stacked along ``dim`` as TorchRL stacks them (same keys, order, values),
+        with fewer strided copies: a root entry that ``_step_mdp`` carried from the previous step's "next"
+        (the same tensor, checked by identity) is that stack shifted by one step, and the done flags,
+        False by construction (:meth:`_output`), are zeros.  None (stack as TorchRL) for anything else:
+        nested or non-tensor entries, keys that differ between steps."""
+        nexts = [td.get("next") for td in steps]
+        root_keys, next_keys = list(steps[0].keys()), list(nexts[0].keys())      # the order: the first step's
+        for td, nxt in zip(steps, nexts):
+            if set(td.keys()) != set(root_keys) or set(nxt.keys()) != set(next_keys):
+                return None
+            if any(not isinstance(td.get(k), torch.Tensor) for k in root_keys if k != "next") or any(
+                    not isinstance(nxt.get(k), torch.Tensor) for k in next_keys):
+                return None
+        flags = ("done", "terminated")
+        shape = (*self.batch_size, len(steps), 1)
+
+        def flag():
+            return torch.zeros(shape, dtype=torch.bool, device=self.device)
+        stacked_next = {k: flag() if k in flags else torch.stack([n.get(k) for n in nexts], dim) for k in next_keys}
+        out = {}
+        for key in root_keys:
+            if key == "next":
+                out[key] = TensorDict._new_unsafe(stacked_next, batch_size=(*self.batch_size, len(steps)),
+                                                  device=self.device)
+                continue
+            values = [td.get(key) for td in steps]
+            carried = key in stacked_next and all(v is n.get(key) for v, n in zip(values[1:], nexts))
+            if carried and key in flags and not values[0].any():
+                out[key] = flag()
+            elif carried and values[0].shape[-1] == 1:       # a shifted copy is cheap only for one-column entries
+                out[key] = torch.cat([values[0].unsqueeze(dim), stacked_next[key].narrow(dim, 0, len(steps) - 1)], dim)
+            else:
+                out[key] = torch.stack(values, dim)
+        return TensorDict._new_unsafe(out, batch_size=(*self.batch_size, len(steps)), device=self.device)
 
     _LEAN_KEYWORDS = {"break_when_any_done", "break_when_all_done", "return_contiguous", "tensordict", "set_state",
                       "trust_policy", "auto_reset", "auto_cast_to_device", "storing_device", "out", "set_truncated"}
