@@ -7,8 +7,11 @@ so the history row with the most environment steps ≤ a checkpoint is the state
 ends in (``--check`` verifies this for one seed at 4·10⁶).  Configurations:
 
 - ``two_point``: the library defaults (antithetic pairs on common random numbers, orthogonal
-  perturbation blocks, pathwise control variates, curvature-normalised steps, iterate averaging,
-  cost test);
+  perturbation blocks, pathwise control variates, the K-step preconditioned by the damped inverse
+  curvature estimate, horizon γ^l ≤ 2⁻⁷, iterate averaging, cost test);
+- ``normalized``: the defaults with the step rule before issue 15's second round (η₁ = c₁s/‖M̄‖);
+- ``long horizon``: the defaults with the earlier horizon rule γ^l ≤ 2⁻¹²;
+- ``previous``: both (the defaults of issue 15's first round);
 - ``noise CV``: the defaults before issue 15 (independent directions, the noise control variates);
 - ``pathwise, iid``: pathwise control variates on independent directions (what the orthogonal blocks buy);
 - ``two_point, no CV``: antithetic pairs, independent directions, no control variates;
@@ -38,10 +41,14 @@ import torch
 
 from torch_lq import exact
 from torch_lq.system import LQSystem
-from torch_lq.trainers.sbrpg import PAPER_SETTINGS, train_sbrpg
+from torch_lq.trainers.population import train_population
+from torch_lq.trainers.sbrpg import PAPER_SETTINGS, default_horizon, train_sbrpg
 
 CONFIGS = {
     "two_point": {},
+    "normalized": dict(step_rule="normalized"),
+    "long horizon": lambda system: dict(horizon=default_horizon(system.gamma, 2.0 ** -12)),
+    "previous": lambda system: dict(step_rule="normalized", horizon=default_horizon(system.gamma, 2.0 ** -12)),
     "noise CV": dict(control_variates="noise", orthogonal=False),
     "pathwise, iid": dict(orthogonal=False),
     "two_point, no CV": dict(control_variates="none", orthogonal=False),
@@ -70,14 +77,38 @@ def at_checkpoints(history: list[dict], checkpoints: list[float]) -> list[dict]:
     return [[row for row in history if row["env_steps"] <= c][-1] for c in checkpoints]
 
 
+def settings(config: str, system: LQSystem) -> dict:
+    """The keyword arguments of a configuration (some depend on the system's γ)."""
+    value = CONFIGS[config]
+    return value(system) if callable(value) else dict(value)
+
+
 def one_run(job: tuple) -> list[dict]:
     """One seed of one configuration on one system (a worker process's unit of work)."""
     name, config, seed, checkpoints = job
     torch.set_num_threads(1)
     system = make_system(name)
     optimum = exact.solve_riccati(system)
-    result = train_sbrpg(system, budget=int(max(checkpoints)), seed=seed, optimum=optimum, **CONFIGS[config])
+    result = train_sbrpg(system, budget=int(max(checkpoints)), seed=seed, optimum=optimum, **settings(config, system))
     return at_checkpoints(result.history, checkpoints)
+
+
+def population_runs(name: str, config: str, seeds: int, checkpoints: list[float]) -> list[list[dict]]:
+    """All seeds as one population (:func:`~torch_lq.trainers.population.train_population`, a row per
+    iteration).  Its rows carry no iterate error; ``wall_s`` is the population's wall time (all seeds
+    together) at the row, read from the rows' timestamps."""
+    torch.set_num_threads(1)
+    system = make_system(name)
+    start = time.perf_counter()
+    results = train_population(system, budget=int(max(checkpoints)), seeds=list(range(seeds)), history_every=1,
+                               optimum=exact.solve_riccati(system), **settings(config, system))
+    wall = time.perf_counter() - start
+    rows = []
+    for result in results:
+        picked = at_checkpoints(result.history, checkpoints)
+        rows.append([dict(row, iterate_rel_error=float("nan"), wall_s=wall * row["env_steps"] / result.env_steps)
+                     for row in picked])
+    return rows
 
 
 def summary(rows: list[list[dict]], checkpoints: list[float]) -> dict:
@@ -111,6 +142,9 @@ def main() -> None:
     parser.add_argument("--configs", nargs="+", default=["two_point", "noise CV"], choices=list(CONFIGS))
     parser.add_argument("--workers", type=int, default=1, help="seeds run in this many processes at once")
     parser.add_argument("--check", action="store_true", help="also verify a 4e6 budget ends at the 1e7 run's row")
+    parser.add_argument("--population", action="store_true",
+                        help="run the seeds as one population (train_population) instead of one process per seed; "
+                             "wall = the population's (all seeds), prorated by environment steps")
     args = parser.parse_args()
     print(f"Median over seeds 0–{args.seeds - 1} of the relative error of the returned (averaged) policy "
           f"[worst seed] (median wall s, one thread per run, {args.workers} run(s) at a time)\n")
@@ -120,7 +154,10 @@ def main() -> None:
             header = " | ".join(f"{c:.0e} steps" for c in checkpoints)
             print(f"**{name}**\n\n| configuration | {header} |\n|---|" + "---|" * len(checkpoints), flush=True)
             for config in args.configs:
-                rows = list(pool.map(one_run, [(name, config, seed, checkpoints) for seed in range(args.seeds)]))
+                if args.population and CONFIGS[config] is not PAPER_SETTINGS:
+                    rows = population_runs(name, config, args.seeds, checkpoints)
+                else:
+                    rows = list(pool.map(one_run, [(name, config, seed, checkpoints) for seed in range(args.seeds)]))
                 result = summary(rows, checkpoints)
                 cells = " | ".join(f"{r['rel']:.1e} [{r['worst']:.1e}] ({r['wall']:.0f} s)" for r in result.values())
                 print(f"| {config} | {cells} |", flush=True)
