@@ -239,6 +239,43 @@ class TestTrainer:
         assert torch.isfinite(K).all() and not torch.equal(K, torch.zeros_like(K))
         assert float(exact.spectral_radius(random_system, K)) < 1           # (reporting only: the step is safe)
 
+    def test_preconditioner_is_the_damped_inverse_curvature(self, random_system):
+        """(M̄₊ + λI)⁻¹ against its definition: λ = (β/(2−β))^½ ‖V̄^½‖_F, at least MIN_DAMPING·‖M̄‖; a
+        negative eigenvalue of M̄ is clipped at 0; V̄ is the EMA of (M̂ − M̄)², M̄ the EMA of M̂."""
+        from torch_lq.trainers.sbrpg import MIN_DAMPING
+        trainer = SBRPGTrainer(random_system, budget=100_000, seed=0)
+        beta = trainer.curvature_ema
+        Q, _ = torch.linalg.qr(torch.tensor([[1.0, 2.0], [3.0, -1.0]], dtype=D))
+        trainer._update_curvature(Q @ torch.diag(torch.tensor([4.0, -1.0], dtype=D)) @ Q.mT)
+        torch.testing.assert_close(trainer._damped_inverse_curvature(),
+                                   Q @ torch.diag(torch.tensor([1 / (4 + 4 * MIN_DAMPING), 1 / (4 * MIN_DAMPING)],
+                                                               dtype=D)) @ Q.mT)
+        M0 = trainer.curvature.clone()
+        M_hat = torch.tensor([[5.0, 1.0], [1.0, 2.0]], dtype=D)
+        trainer._update_curvature(M_hat)
+        torch.testing.assert_close(trainer.curvature, M0 + beta * (M_hat - M0))
+        torch.testing.assert_close(trainer.curvature_var, beta * (M_hat - M0) ** 2)
+        lam = max((beta / (2 - beta) * float(trainer.curvature_var.sum())) ** 0.5,
+                  MIN_DAMPING * float(torch.linalg.eigvalsh(trainer.curvature)[-1]))
+        w, V = torch.linalg.eigh(trainer.curvature)
+        torch.testing.assert_close(trainer._damped_inverse_curvature(), V @ torch.diag(1 / (w.clamp_min(0) + lam)) @ V.mT)
+
+    def test_preconditioned_step_applies_the_preconditioner_to_K(self, random_system):
+        """The preconditioned rule writes (M̄₊ + λI)⁻¹ ĝ_K Ŝ⁻¹ into K.grad with η₁ = c₁s, and gives the
+        Σ-step the normalized rule's η₂ (two trainers on the same seed see the same first batch)."""
+        steps = {}
+        for rule in ("preconditioned", "normalized"):
+            trainer = SBRPGTrainer(random_system, budget=100_000, seed=0, step_rule=rule)
+            L = trainer.policy.scale_tril.detach().clone()
+            out = trainer.loss(trainer._next_batch())
+            out["loss_objective"].backward()
+            raw = trainer.policy.K.grad.clone()
+            steps[rule] = trainer._step_sizes(out, L)
+            if rule == "preconditioned":
+                torch.testing.assert_close(trainer.policy.K.grad, trainer._damped_inverse_curvature() @ raw)
+                assert steps[rule][0] == trainer.lr_K * trainer._schedule()
+        assert steps["preconditioned"][1] == steps["normalized"][1]
+
     def test_sigma_trust_region_keeps_sigma_positive_definite(self, paper_system):
         trainer = SBRPGTrainer(paper_system, budget=10 ** 7, rollouts=20, step_rule="fixed", lr_K=0.1,
                                lr_Sigma=1e3, decay=0.0, probe_rollouts=0, seed=0)
