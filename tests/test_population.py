@@ -194,6 +194,31 @@ def test_kernel_of_several_systems_equals_each_systems_kernel():
         stacked.columns(x0[0, 0].mT, eps[:, 0, 0].mT, noise[:, 0, 0].mT, K[0, 0, 0], L[0, 0, 0])
 
 
+@pytest.mark.parametrize("which", ["paper", "random"])
+def test_population_rollout_in_the_batch_last_layout_equals_the_batch_layout(which, paper_system, random_system):
+    """The population's rollout of one shared system (RolloutKernel.columns on the draws' batch-last layout,
+    trajectory included) = RolloutKernel.__call__ on the same draws in the batch layout, a zero-noise
+    learner (not in the mask) included, and the full-width draw reuses its buffer."""
+    system = paper_system if which == "paper" else random_system
+    trainer = PopulationSBRPGTrainer(system, seeds=[0, 1, 2], budget=10 ** 7, rollouts=10)
+    mask = [True, False, True]
+    x0, eps, noise = trainer._noise(mask, trainer.M, 1, 0)
+    g = torch.Generator().manual_seed(5)
+    K = trainer.K[:, None, None] + 0.1 * torch.randn(3, 4, trainer.M, *trainer.K.shape[-2:], generator=g,
+                                                       dtype=torch.float64)
+    L = trainer.L[:, None, None] + 0.1 * torch.randn(3, 4, trainer.M, *trainer.L.shape[-2:], generator=g,
+                                                       dtype=torch.float64).tril()
+    got = trainer._rollout(x0, eps, noise, K, L, states=True)
+    want = trainer.kernel(x0.movedim(0, -1), eps.movedim(1, -1), noise.movedim(1, -1), K, L, states=True)
+    assert [v.shape for v in got] == [v.shape for v in want]
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    assert not eps[:, :, 1].any() and not x0[:, 1].any() and eps[:, :, 0].std() > 0.5
+    first = eps.clone()
+    again = trainer._noise(mask, trainer.M, 1, 0)[1]                # the next draws, in the same buffer
+    assert again.data_ptr() == eps.data_ptr() and not torch.equal(again, first)
+
+
 def test_learner_on_its_own_system_equals_the_population_of_that_system_alone():
     """Learner i of a population with one system per learner ends (K, Σ, env steps, history) bit for bit as
     the population of system i alone with seed i: its numbers do not depend on the others' systems."""
