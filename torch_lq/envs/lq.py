@@ -33,7 +33,7 @@ NOISE_LAWS = ("gaussian", "rademacher")
 #: The integer dtype of the same width in which the ``state`` entry holds x bit for bit.
 _STATE_STORAGE = {torch.float64: torch.int64, torch.float32: torch.int32}
 
-#: Batches of at least this many trajectories step through the compiled step when ``compile=None``.
+#: Batches of at least this many trajectories step through the compiled step when ``compile_step=None``.
 COMPILE_MIN_BATCH = 16384
 
 
@@ -77,6 +77,7 @@ _COMPILED_ADVANCE = []      # the torch.compile wrapper of _advance, made on fir
 
 
 def _compiled_advance():
+    """:func:`_advance` compiled (dynamic batch size, fused multiply-adds), one wrapper for all environments."""
     if not _COMPILED_ADVANCE:
         _COMPILED_ADVANCE.append(torch.compile(_advance, dynamic=True, fullgraph=True,
                                                options={"cpp.enable_floating_point_contract_flag": "fast"}))
