@@ -212,15 +212,17 @@ class LSTDQ(TensorDictModuleBase):
         self.chunk_size = V.check_int("chunk_size", chunk_size)
 
     def _chunks(self, transitions: TensorDictBase):
+        """(φ, ξ, c) per chunk of the flattened transitions; only the four entries are read (flattened one
+        by one, so the other entries of a rollout are never copied)."""
         m, n = self.state_dim, self.action_dim
-        flat = transitions.reshape(-1)
+        columns = []
         for key, width in zip(TRANSITION_KEYS, (m, n, m, 1)):
-            if flat.get(key, None) is None or flat.get(key).shape[-1] != width:
+            value = transitions.get(key, None)
+            if value is None or value.shape[-1] != width:
                 raise ValueError(f"the transitions need the key {key!r} with last dimension {width}")
-        for start in range(0, flat.shape[0], self.chunk_size):
-            block = flat[start:start + self.chunk_size]
-            x, u = block["observation"].detach().double(), block["action"].detach().double()
-            x_next, reward = block["next", "observation"].detach().double(), block["next", "reward"].detach().double()
+            columns.append(value.detach().reshape(-1, width))
+        for start in range(0, columns[0].shape[0], self.chunk_size):
+            x, u, x_next, reward = (column[start:start + self.chunk_size].double() for column in columns)
             if not (torch.isfinite(x_next).all() and torch.isfinite(reward).all()):
                 raise ValueError("the transitions have non-finite states or rewards (a diverged rollout?)")
             yield features(x, u), next_features(x_next), -reward[:, 0]
