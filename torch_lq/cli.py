@@ -311,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sbrpg: perturbations M per iteration; zo: rollouts per iteration")
     p.add_argument("--horizon", type=V.positive_int_argument,
                    help="sbrpg, zo, ce, lspi: rollout length l, steps per trajectory (sbrpg: default from γ; "
-                        "zo: the same, 200 at γ = 1; ce, lspi: 20)")
+                        "zo: the same, 200 at γ = 1; ce: 20; lspi: 5)")
     p.add_argument("--radius", type=_positive_float,
                    help="sbrpg: smoothing radius r (r₁ = r₂); zo: r of K ± rU, default 1e-3")
     p.add_argument("--estimator", choices=["one_point", "two_point"], help="sbrpg: default two_point")
