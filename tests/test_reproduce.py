@@ -63,7 +63,9 @@ def test_model_based_reach_optimum_and_default_beats_paper_estimator(quick_run):
     assert method("RPG")["final_rel_error_median"] < 1e-9
     assert method("IPO")["final_rel_error_median"] < 1e-9
     paper, default = method("SB-RPG, paper"), method("SB-RPG, torch_lq default")
-    assert 0 < default["env_steps"] <= paper["env_steps"]  # equal budgets, never more for the default
+    # equal budgets (--quick: 2e5): both within it, and the default's batches (4M·l plus cost tests) use at most
+    # 1 % more of it than the paper's (2M·l) — they fill it in different granularities
+    assert 0 < paper["env_steps"] <= 200_000 and 0 < default["env_steps"] <= min(200_000, 1.01 * paper["env_steps"])
     assert default["final_rel_error_median"] < paper["final_rel_error_median"]
 
 
