@@ -476,7 +476,7 @@ class LQEnv(EnvBase):
     def _stack_steps(self, steps: list, dim: int) -> TensorDict | None:
         """The lean loop's steps stacked along ``dim`` as TorchRL stacks them (same keys, order, values),
         with fewer strided copies: a root entry that ``_step_mdp`` carried from the previous step's "next"
-        (the same tensor, checked by identity) is that stack shifted by one step, and the done flags,
+        (the same tensor, checked by identity) is that stack shifted by one step (:meth:`_shifted`), and the done flags,
         False by construction (:meth:`_output`), are zeros.  None (stack as TorchRL) for anything else:
         nested or non-tensor entries, keys that differ between steps."""
         nexts = [td.get("next") for td in steps]
@@ -503,11 +503,20 @@ class LQEnv(EnvBase):
             carried = key in stacked_next and all(v is n.get(key) for v, n in zip(values[1:], nexts))
             if carried and key in flags and not values[0].any():
                 out[key] = flag()
-            elif carried and values[0].shape[-1] == 1:       # a shifted copy is cheap only for one-column entries
-                out[key] = torch.cat([values[0].unsqueeze(dim), stacked_next[key].narrow(dim, 0, len(steps) - 1)], dim)
+            elif carried:
+                out[key] = self._shifted(values[0], stacked_next[key], dim)
             else:
                 out[key] = torch.stack(values, dim)
         return TensorDict._new_unsafe(out, batch_size=(*self.batch_size, len(steps)), device=self.device)
+
+    @staticmethod
+    def _shifted(first: torch.Tensor, stacked: torch.Tensor, dim: int) -> torch.Tensor:
+        """[first, stacked[…, :-1]] along ``dim``: two copies whose rows are contiguous on both sides (a
+        few times faster on CPU than ``torch.cat`` or ``torch.stack`` of the per-step tensors)."""
+        out = torch.empty_like(stacked)
+        out.select(dim, 0).copy_(first)
+        out.narrow(dim, 1, stacked.shape[dim] - 1).copy_(stacked.narrow(dim, 0, stacked.shape[dim] - 1))
+        return out
 
     _LEAN_KEYWORDS = {"break_when_any_done", "break_when_all_done", "return_contiguous", "tensordict", "set_state",
                       "trust_policy", "auto_reset", "auto_cast_to_device", "storing_device", "out", "set_truncated"}
