@@ -36,6 +36,9 @@ def _rollout(env, policy, steps, rollout=None, **kwargs):
 
 def _assert_same(a, b, rtol=0.0):
     assert a.batch_size == b.batch_size and a.names == b.names and type(a) is type(b)
+    for td in (a, a.get("next")):  # a tuple that equals a torch.Size is not one: reshape/flatten would fail
+        assert type(td.batch_size) is torch.Size
+    assert a.reshape(-1).batch_size == (a.numel(),)
     assert list(a.keys(True, True)) == list(b.keys(True, True))
     for key in a.keys(True, True):
         x, y = a[key], b[key]

@@ -496,7 +496,7 @@ class LQEnv(EnvBase):
         out = {}
         for key in root_keys:
             if key == "next":
-                out[key] = TensorDict._new_unsafe(stacked_next, batch_size=(*self.batch_size, len(steps)),
+                out[key] = TensorDict._new_unsafe(stacked_next, batch_size=torch.Size((*self.batch_size, len(steps))),
                                                   device=self.device)
                 continue
             values = [td.get(key) for td in steps]
@@ -507,7 +507,7 @@ class LQEnv(EnvBase):
                 out[key] = self._shifted(values[0], stacked_next[key], dim)
             else:
                 out[key] = torch.stack(values, dim)
-        return TensorDict._new_unsafe(out, batch_size=(*self.batch_size, len(steps)), device=self.device)
+        return TensorDict._new_unsafe(out, batch_size=torch.Size((*self.batch_size, len(steps))), device=self.device)
 
     @staticmethod
     def _shifted(first: torch.Tensor, stacked: torch.Tensor, dim: int) -> torch.Tensor:
