@@ -3,8 +3,9 @@
 S independent learners — different seeds and, optionally, different scalar settings ``lr_K``,
 ``lr_Sigma``, ``radius`` and different systems of the same shapes — advance together: one
 Python-level iteration rolls out every learner's 4M perturbed policies as one tensor batch
-[S, 4, M] (:class:`~torch_lq.collectors.compiled.RolloutKernel`) and updates all of them with
-vectorised tensor code; there is no Python loop over learners except
+[S, 4, M] (:class:`~torch_lq.collectors.compiled.RolloutKernel`; for a shared system in its batch-last
+layout, :meth:`~torch_lq.collectors.compiled.RolloutKernel.columns`, elementwise over the whole batch)
+and updates all of them with vectorised tensor code; there is no Python loop over learners except
 to draw each learner's random numbers from its own generator (so a learner's stream does not
 depend on the others).
 
@@ -263,16 +264,17 @@ class PopulationSBRPGTrainer:
         """x0 [m, S, blocks, count], ε [l, n, S, blocks, count], noise [l, d, S, blocks, count] (the kernel's
         batch-last layout, :meth:`RolloutKernel.columns`) from one ``randn(m + l·(n + d), blocks·count)`` of each
         learner's generator ``which`` (zeros for learners not in ``mask``; ``only``: the learners of ``mask``
-        alone, in place of S).  The full-width draw goes into one buffer kept between iterations."""
+        alone, in place of S).  A full-width draw goes into a buffer kept between iterations (one per stream
+        and shape; its views are valid until the next draw of that stream)."""
         m, n, d, l = self.K.shape[-1], self.K.shape[-2], self.kernel.noise_dim, self.l
         width = m + l * (n + d)
         rows = [s for s, on in enumerate(mask) if on or not only]
-        shape = (len(rows), width, blocks * count)
-        Z = self._buffers.get(shape) if len(rows) == self.S else None
+        shape, full = (len(rows), width, blocks * count), len(rows) == self.S
+        Z = self._buffers.get((which, shape)) if full else None
         if Z is None:
             Z = torch.empty(shape, dtype=self.dtype, device=self.device)
-            if len(rows) == self.S:
-                self._buffers[shape] = Z
+            if full:
+                self._buffers[which, shape] = Z
         for i, s in enumerate(rows):
             if mask[s]:
                 torch.randn(shape[1:], generator=self._generators[s][which], out=Z[i])
@@ -323,8 +325,8 @@ class PopulationSBRPGTrainer:
         x0, eps, noise = self._noise(active, self.M, 1 if two else 2, 0)
         pathwise = self.pathwise is not None
         out = self._rollout(x0, eps, noise, self.K[:, None, None] + dK, self.L[:, None, None] + dL, states=pathwise)
-        extra = dict(trajectory=out[4], action_noise=eps.movedim(1, -1), update=torch.tensor(active, device=self.device)) \
-            if pathwise else {}
+        extra = dict(trajectory=out[4], action_noise=eps.movedim(1, -1),
+                     update=torch.tensor(active, device=self.device)) if pathwise else {}
         return self.estimate(*out[:4], U, V, **extra)
 
     def estimate(self, f, S_i, W, E, U, V, *, trajectory=None, action_noise=None, update=None) -> _Estimates:
