@@ -154,3 +154,23 @@ def test_other_rollouts_take_envbase_rollout(monkeypatch, paper_system):
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         TransformedEnv(LQEnv(paper_system, batch_size=(2,)), StepCounter(max_steps=5)).rollout(3, policy)
     assert calls == ["TransformedEnv"]
+
+
+def test_lean_rollout_behaves_as_envbase_rollout_under_tensordict_operations(paper_system):
+    """The lean loop builds its tensordicts without validation: every common operation on the result
+    gives what it gives on EnvBase.rollout's (type, batch size and its type, names, device, keys, values)."""
+    policy = _policy(paper_system)
+    lean = _rollout(LQEnv(paper_system, batch_size=(2, 3), seed=1), policy, 4, break_when_any_done=False)
+    generic = _rollout(LQEnv(paper_system, batch_size=(2, 3), seed=1), policy, 4, rollout=EnvBase.rollout,
+                       break_when_any_done=False)
+    operations = [lambda t: t, lambda t: t.reshape(-1), lambda t: t.view(-1), lambda t: t.flatten(0, 1),
+                  lambda t: t[..., 0], lambda t: t.clone(), lambda t: t.contiguous(), lambda t: t.unbind(-1)[1],
+                  lambda t: t.select("observation", ("next", "reward")), lambda t: t.exclude("loc"),
+                  lambda t: t.to("cpu"), lambda t: t.split(2, -1)[1], lambda t: t["next"],
+                  lambda t: t[t["next", "reward"].squeeze(-1) < -0.01]]
+    for op in operations:
+        a, b = op(lean), op(generic)
+        assert type(a) is type(b) and type(a.batch_size) is type(b.batch_size) and a.batch_size == b.batch_size
+        assert a.names == b.names and a.device == b.device
+        assert list(a.keys(True, True)) == list(b.keys(True, True))
+        assert all(a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]) for key in b.keys(True, True))
