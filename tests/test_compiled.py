@@ -212,7 +212,7 @@ def test_an_infinite_cost_stays_infinite(layout, paper_system):
     assert f[0] == math.inf and S[0, 0, 0] == math.inf and torch.isfinite(f[1]) and not torch.isnan(W).any()
     long = RolloutKernel(paper_system, horizon=60, gamma=0.5, tau=0.1, compile=False)
     g = torch.Generator().manual_seed(0)
-    eps, w = torch.randn(60, 4, 3, generator=g, dtype=torch.float64), torch.randn(60, 4, 4, generator=g, dtype=torch.float64)
+    eps, w = (torch.randn(60, 4, d, generator=g, dtype=torch.float64) for d in (3, 4))
     Kbig = torch.full((3, 1), 1e3, dtype=torch.float64)
     f = long.columns(torch.ones(1, 4, dtype=torch.float64), eps.transpose(1, 2), w.transpose(1, 2), Kbig,
                      torch.eye(3, dtype=torch.float64))[0]

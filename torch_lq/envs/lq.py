@@ -48,7 +48,8 @@ def _advance(x: torch.Tensor, u: torch.Tensor, noise: torch.Tensor, diverged: to
     newly diverged row whose state, resp. action, was not finite)."""
     m, n, k = x.shape[-1], u.shape[-1], G.shape[0]
     pq = G.shape[1] // m - 1
-    inputs = [x[:, j] for j in range(m)] + [u[:, i] for i in range(n)] + [noise[:, j] for j in range(pq, k - m - n + pq)]
+    inputs = ([x[:, j] for j in range(m)] + [u[:, i] for i in range(n)]
+              + [noise[:, j] for j in range(pq, pq + k - m - n)])          # x, u, the additive noise e
     w = [noise[:, c] for c in range(pq)]
     columns = []
     for j in range(m):
