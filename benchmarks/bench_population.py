@@ -62,12 +62,13 @@ def population_section(args, system: LQSystem, optimum, device: torch.device) ->
 
     # --rounds rounds of (one learner, the populations, one learner again); the smallest of each kind used
     best: dict = {}
-    results = {}
+    results, every = {}, {}
     for _ in range(args.rounds):
         for S in [0, 1, *args.learners, 0, 1]:
             fn = (lambda: train_sbrpg(system, budget=budget, seed=0, optimum=optimum)) if S == 0 else \
                 (lambda S=S: population_run(S))
             wall, cpu, results[S] = clocked(fn)
+            every.setdefault(S, []).append(f"{wall:.2f}/{cpu:.2f}")
             old = best.get(S, (math.inf, math.inf))
             best[S] = (min(old[0], wall), min(old[1], cpu))
     print(f"paper system, budget {budget:.3g} env steps per learner, {args.dtype}, device {device}, "
@@ -83,6 +84,8 @@ def population_section(args, system: LQSystem, optimum, device: torch.device) ->
         print(f"| {S} | {wall:.2f} | {cpu:.2f} | {wall / best[0][0]:.2f} | {cpu / best[0][1]:.2f} | "
               f"{cpu / best[1][1]:.2f} | {steps / wall:.3g} | {statistics.median(r.relative_error for r in pool):.2e} "
               f"| {target} |")
+    print("\nevery run, wall/CPU s in run order: " + "; ".join(
+        f"{'train_sbrpg' if S == 0 else f'S={S}'} {', '.join(runs)}" for S, runs in every.items()))
     population = {S: results[S] for S in args.learners}
     one_results = results[1]
     if args.seeds:
