@@ -55,7 +55,7 @@ EVALUATION_COLUMNS = ("iteration", "env_steps", "cost", "gap", "rel_gap", "K_err
 #: The default Monte Carlo horizon is the smallest l with γ^l ≤ this.  The Monte Carlo numbers are compared
 #: with the exact l-step cost f^(l), so l sets no bias, only how much of f the comparison covers (the tail
 #: f − f^(l) is γ^l times the cost from the state distribution at step l).  SB-RPG's rule,
-#: trainers.sbrpg.HORIZON_TOLERANCE = 2⁻¹², serves another purpose: there l biases the gradient estimate.
+#: trainers.sbrpg.HORIZON_TOLERANCE = 2⁻⁷, serves another purpose: there l biases the gradient estimate.
 HORIZON_TOLERANCE = 1e-6
 
 #: Relative tolerance of the linearity checks in :func:`linear_gaussian_parameters`, in units of eps(dtype).
