@@ -294,10 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "torch_lq.trainers.api.register_algorithm")
     p.add_argument("--iterations", type=V.positive_int_argument, help="iterations (rpg: 250, ipo: 10)")
     p.add_argument("--lr-K", dest="lr_K", type=_positive_float,
-                   help="η₁ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised step, default 0.5; "
+                   help="η₁ (rpg: default 0.5; sbrpg: fraction of the curvature-preconditioned step, default 0.5; "
                         "zo: default 0.1)")
     p.add_argument("--lr-Sigma", dest="lr_Sigma", type=_positive_float,
-                   help="η₂ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised step, default 0.5)")
+                   help="η₂ (rpg: default 0.5; sbrpg: fraction of the curvature-normalised Σ step, default 0.5)")
     p.add_argument("--init", metavar="POLICY",
                    help="initial policy file (default K = 0, Σ = 0.5·I; τ = 0: Sigma may be omitted, "
                         "the deterministic u = −Kx for rpg, ipo, zo)")
