@@ -1,4 +1,6 @@
 """Shared fixtures: the paper's system, a random vector system, and the ``gpu`` skip."""
+import signal
+
 import pytest
 import torch
 
@@ -19,8 +21,17 @@ def random_system() -> LQSystem:
 
 def pytest_configure(config):
     """One intra-op thread for the whole suite: the matrices are small, and on a shared 2-core
-    machine a busy second core makes torch's threaded batched matmuls 10-200x slower."""
+    machine a busy second core makes torch's threaded batched matmuls 10-200x slower.
+
+    Ctrl-C as a terminal delivers it: a job that a non-interactive shell starts in the background
+    (``cmd &``, some CI runners) inherits SIGINT *ignored*, and so would every process the tests
+    start, so the interruption tests (the sweep's, the recorder's) would test nothing.  The
+    programs themselves keep honouring an inherited SIG_IGN (``nohup``-style runs stay uninterruptible);
+    a Python handler here becomes SIG_DFL in a child across exec, where Python turns it into
+    KeyboardInterrupt again."""
     torch.set_num_threads(1)
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_collection_modifyitems(config, items):
