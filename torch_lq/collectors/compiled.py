@@ -71,6 +71,32 @@ def _trajectory(xs: list) -> tuple[torch.Tensor]:
     return (torch.stack([x.expand(xs[-1].shape) for x in xs]),)
 
 
+def _inputs(x: torch.Tensor, u: torch.Tensor, w: torch.Tensor, pq: int) -> torch.Tensor:
+    """[x, u, w_W] at the batch shape: the rows that :attr:`LQEnv.dynamics_matrix` multiplies (w's first
+    p + q entries are the multiplicative noises, the rest the additive one)."""
+    batch = u.shape[:-1]
+    return torch.cat([x.expand(*batch, x.shape[-1]), u, w[..., pq:].expand(*batch, w.shape[-1] - pq)], dim=-1)
+
+
+def _discounted_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
+                     log_norm: torch.Tensor, discount: torch.Tensor, tau: float, states: bool, step) -> tuple:
+    """The loop of :func:`rollout_sums` and :func:`rollout_sums_fused`: ``step(x, ε_t, w_t)`` gives
+    (xᵀQx + uᵀRu, x_{t+1}) in either form; the entropy term, the sums and the finish are shared."""
+    m, n = K.shape[-1], K.shape[-2]
+    eye = torch.eye(n, dtype=K.dtype, device=K.device)
+    x = x0
+    cost = S = W = E = None
+    xs = []
+    for t in range(discount.shape[0]):
+        eps, w = action_noise[t], noise[t]
+        xs.append(x)
+        quadratic, x_next = step(x, eps, w)
+        stage = quadratic + tau * (-0.5 * (eps * eps).sum(-1) - log_norm)
+        cost, S, W, E = _accumulate((cost, S, W, E), discount[t], stage, x, eps, eye)
+        x = x_next
+    return _finish(cost, S, W, E, x.shape[:-1], m, n) + (_trajectory(xs + [x]) if states else ())
+
+
 def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
                  L: torch.Tensor, dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, log_norm: torch.Tensor,
                  discount: torch.Tensor, tau: float, states: bool = False) -> tuple[torch.Tensor, ...]:
@@ -93,24 +119,18 @@ def rollout_sums(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tens
         f̂ [*b], S [*b, m, m], W [*b, n, m], E [*b, n, n] (and the trajectory); a rollout whose state
         overflowed has +inf (never NaN) in f̂ and in its moments.
     """
-    m, n = K.shape[-1], K.shape[-2]
+    m = K.shape[-1]
     pq = dynamics.shape[-1] // m - 1
-    eye = torch.eye(n, dtype=K.dtype, device=K.device)
-    x = x0
-    cost = S = W = E = None
-    xs = []
-    for t in range(discount.shape[0]):
-        eps, w = action_noise[t], noise[t]
-        xs.append(x)
+
+    def step(x, eps, w):
         u = -(K @ x.unsqueeze(-1)).squeeze(-1) + (L @ eps.unsqueeze(-1)).squeeze(-1)
-        g = discount[t]
-        stage = ((x @ Q) * x).sum(-1) + ((u @ R) * u).sum(-1) + tau * (-0.5 * (eps * eps).sum(-1) - log_norm)
-        cost, S, W, E = _accumulate((cost, S, W, E), g, stage, x, eps, eye)
-        batch = u.shape[:-1]
-        inputs = torch.cat([x.expand(*batch, m), u, w[..., pq:].expand(*batch, w.shape[-1] - pq)], dim=-1)
+        quadratic = ((x @ Q) * x).sum(-1) + ((u @ R) * u).sum(-1)
+        inputs = _inputs(x, u, w, pq)
         Y = (inputs @ dynamics).unflatten(-1, (1 + pq, m))
-        x = Y[..., 0, :] + (w[..., :pq].unsqueeze(-2) @ Y[..., 1:, :]).squeeze(-2) if pq else Y[..., 0, :]
-    return _finish(cost, S, W, E, x.shape[:-1], m, n) + (_trajectory(xs + [x]) if states else ())
+        x_next = Y[..., 0, :] + (w[..., :pq].unsqueeze(-2) @ Y[..., 1:, :]).squeeze(-2) if pq else Y[..., 0, :]
+        return quadratic, x_next
+
+    return _discounted_sums(x0, action_noise, noise, K, log_norm, discount, tau, states, step)
 
 
 def rollout_sums_fused(x0: torch.Tensor, action_noise: torch.Tensor, noise: torch.Tensor, K: torch.Tensor,
@@ -120,26 +140,19 @@ def rollout_sums_fused(x0: torch.Tensor, action_noise: torch.Tensor, noise: torc
     """:func:`rollout_sums` written with broadcast products and sums over the short matrix dims instead
     of batched matrix products: what ``torch.compile`` fuses into one loop (a batched matmul of 3×1
     matrices is an external library call that the compiler cannot fuse; eagerly this form is slower)."""
-    m, n = K.shape[-1], K.shape[-2]
+    m = K.shape[-1]
     pq = dynamics.shape[-1] // m - 1
     G = dynamics.unflatten(-1, (1 + pq, m))                                     # [k, 1 + pq, m]
-    eye = torch.eye(n, dtype=K.dtype, device=K.device)
-    x = x0
-    cost = S = W = E = None
-    xs = []
-    for t in range(discount.shape[0]):
-        eps, w = action_noise[t], noise[t]
-        xs.append(x)
+
+    def step(x, eps, w):
         u = (L * eps.unsqueeze(-2)).sum(-1) - (K * x.unsqueeze(-2)).sum(-1)
-        g = discount[t]
-        stage = (x.unsqueeze(-1) * Q * x.unsqueeze(-2)).sum((-2, -1)) + (u.unsqueeze(-1) * R * u.unsqueeze(-2)).sum(
-            (-2, -1)) + tau * (-0.5 * (eps * eps).sum(-1) - log_norm)
-        cost, S, W, E = _accumulate((cost, S, W, E), g, stage, x, eps, eye)
-        batch = u.shape[:-1]
-        inputs = torch.cat([x.expand(*batch, m), u, w[..., pq:].expand(*batch, w.shape[-1] - pq)], dim=-1)
+        quadratic = (x.unsqueeze(-1) * Q * x.unsqueeze(-2)).sum((-2, -1)) + (
+            u.unsqueeze(-1) * R * u.unsqueeze(-2)).sum((-2, -1))
+        inputs = _inputs(x, u, w, pq)
         coef = torch.cat([torch.ones_like(w[..., :1]), w[..., :pq]], dim=-1)              # (1, w_1, ..., w_pq)
-        x = (inputs[..., :, None, None] * G * coef[..., None, :, None]).sum((-3, -2))
-    return _finish(cost, S, W, E, x.shape[:-1], m, n) + (_trajectory(xs + [x]) if states else ())
+        return quadratic, (inputs[..., :, None, None] * G * coef[..., None, :, None]).sum((-3, -2))
+
+    return _discounted_sums(x0, action_noise, noise, K, log_norm, discount, tau, states, step)
 
 
 def columns_function(dynamics: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, discount: torch.Tensor, tau: float):
