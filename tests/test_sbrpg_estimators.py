@@ -146,31 +146,30 @@ class TestOrthogonalPerturbations:
         assert z.abs().max() < 5
 
 
+def assert_within_five_standard_errors(point: str, control_variates: str) -> None:
+    """40 consecutive batches of 100 pairs at ``point``: ĝ_K and Ĝ within 5 standard errors of the exact gradients."""
+    make, at = POINTS[point]
+    system = make()
+    K, Sigma = at(system)
+    grad_K, grad_Sigma = exact_gradients(system, K, Sigma)
+    outs = estimates(system, K, Sigma, rollouts=100, batches=40, control_variates=control_variates)
+    assert z_scores([o["grad_K"] for o in outs], grad_K).abs().max() < 5
+    assert z_scores([o["grad_Sigma"] for o in outs], grad_Sigma).abs().max() < 5
+
+
 class TestPathwiseEstimator:
     @pytest.mark.parametrize("point", list(POINTS))
     def test_within_five_standard_errors(self, point):
         """Averaged over 40 consecutive batches (the fit carried over) of orthogonal perturbation blocks, ĝ_K
         and Ĝ match the exact gradients of the l-step objective (r = 0.02: the smoothing bias is far below the
         standard error)."""
-        make, at = POINTS[point]
-        system = make()
-        K, Sigma = at(system)
-        grad_K, grad_Sigma = exact_gradients(system, K, Sigma)
-        outs = estimates(system, K, Sigma, rollouts=100, batches=40, control_variates="pathwise")
-        assert z_scores([o["grad_K"] for o in outs], grad_K).abs().max() < 5
-        assert z_scores([o["grad_Sigma"] for o in outs], grad_Sigma).abs().max() < 5
+        assert_within_five_standard_errors(point, "pathwise")
 
     @pytest.mark.parametrize("point", ["paper, initial policy", "8x4, initial policy"])
     def test_noise_control_variates_on_orthogonal_blocks(self, point):
         """The cross-fitted noise control variates stay unbiased on orthogonal blocks (their even/odd halves
         are independent)."""
-        make, at = POINTS[point]
-        system = make()
-        K, Sigma = at(system)
-        grad_K, grad_Sigma = exact_gradients(system, K, Sigma)
-        outs = estimates(system, K, Sigma, rollouts=100, batches=40, control_variates="noise")
-        assert z_scores([o["grad_K"] for o in outs], grad_K).abs().max() < 5
-        assert z_scores([o["grad_Sigma"] for o in outs], grad_Sigma).abs().max() < 5
+        assert_within_five_standard_errors(point, "noise")
 
     @pytest.mark.parametrize("point, batches, bound", [("paper, optimum", 120, 0.85), ("8x4, optimum", 20, 0.5)])
     def test_removes_variance(self, point, batches, bound):
