@@ -488,15 +488,9 @@ class PopulationSBRPGTrainer:
         self.has_curvature |= go
 
     def _damped_inverse_curvature(self) -> torch.Tensor:
-        """SBRPGTrainer._damped_inverse_curvature per learner: (M̄₊ + λI)⁻¹ [S, n, n] with
-        λ = max((β/(2−β))^½ ‖V̄^½‖_F, MIN_DAMPING·‖M̄₊‖) (zero where λ is not positive)."""
-        beta = self.settings["curvature_ema"]
-        w, Q = torch.linalg.eigh(self.curvature)
-        w = w.clamp_min(0)
-        damping = torch.maximum((beta / (2 - beta) * self.curvature_var.sum((-2, -1))).sqrt(),
-                                sbrpg_trainer.MIN_DAMPING * w[:, -1])
-        inverse = (Q / (w + damping[:, None]).unsqueeze(-2)) @ Q.mT
-        return torch.where((damping > 0)[:, None, None], inverse, 0.0)
+        """:func:`~torch_lq.trainers.sbrpg.damped_inverse_curvature` per learner [S, n, n]."""
+        return sbrpg_trainer.damped_inverse_curvature(self.curvature, self.curvature_var,
+                                                      self.settings["curvature_ema"])
 
     def _safeguarded_step(self, go, K_old, L_old, est: _Estimates, eta_K, eta_Sigma) -> None:
         """SBRPGTrainer._safeguarded_step per learner: propose, test, halve on rejection."""

@@ -118,6 +118,19 @@ PAPER_SETTINGS = dict(estimator="one_point", pullback="paper", step_rule="fixed"
                       radius=0.1, decay=0.0, averaging=None, probe_rollouts=0, orthogonal=False)
 
 
+def damped_inverse_curvature(curvature: torch.Tensor, curvature_var: torch.Tensor, beta: float) -> torch.Tensor:
+    """(M̄₊ + λI)⁻¹ [..., n, n] (docs/theory.md §8.7): M̄'s eigenvalues clipped at 0 plus λ, its standard
+    error λ = (β/(2−β))^½ ‖V̄^½‖_F (the spread of an exponential average, weight β, of batches of
+    entrywise spread V̄), at least ``MIN_DAMPING`` ‖M̄₊‖; zero where λ is not positive.  The stiffest
+    direction gets the ``normalized`` rule's step c₁s/‖M̄‖, a direction of curvature w ≫ λ the Newton
+    fraction c₁s/w.  Leading dims are learners (the population trainer) or none."""
+    w, Q = torch.linalg.eigh(curvature)
+    w = w.clamp_min(0)
+    damping = torch.maximum((beta / (2 - beta) * curvature_var.sum((-2, -1))).sqrt(), MIN_DAMPING * w[..., -1])
+    inverse = (Q / (w + damping[..., None]).unsqueeze(-2)) @ Q.mT
+    return torch.where((damping > 0)[..., None, None], inverse, 0.0)
+
+
 def default_horizon(gamma: float, tolerance: float = HORIZON_TOLERANCE) -> int:
     """The smallest l with γ^l ≤ ``tolerance`` (the truncation then shifts f's minimiser by a relative
     cost of order γ^{2l}, in practice far below it: :data:`HORIZON_TOLERANCE`)."""
@@ -371,17 +384,8 @@ class SBRPGTrainer:
         self.curvature_var = self.curvature_var.lerp(deviation * deviation, self.curvature_ema)
 
     def _damped_inverse_curvature(self) -> torch.Tensor:
-        """(M̄₊ + λI)⁻¹: M̄'s eigenvalues clipped at 0 plus λ, its standard error
-        λ = (β/(2−β))^½ ‖V̄^½‖_F (the spread of an exponential average of batches of spread V̄), at least
-        ``MIN_DAMPING`` ‖M̄‖.  The stiffest direction gets the ``normalized`` rule's step c₁s/‖M̄‖, a
-        direction of curvature w ≫ λ the Newton fraction c₁s/w."""
-        beta = self.curvature_ema
-        w, Q = torch.linalg.eigh(self.curvature)
-        top = float(w[-1].clamp_min(0))
-        damping = max(math.sqrt(beta / (2 - beta) * float(self.curvature_var.sum())), MIN_DAMPING * top)
-        if not damping > 0:
-            return torch.zeros_like(self.curvature)
-        return (Q / (w.clamp_min(0) + damping)) @ Q.mT
+        """:func:`damped_inverse_curvature` of this trainer's M̄, V̄."""
+        return damped_inverse_curvature(self.curvature, self.curvature_var, self.curvature_ema)
 
     def _safeguarded_step(self, K_old: torch.Tensor, L_old: torch.Tensor) -> float:
         """Propose, test, halve on rejection (module docstring, *Safeguards*); the scale of the step
