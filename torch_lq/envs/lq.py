@@ -11,6 +11,7 @@ The dynamics and stage reward are
 """
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from typing import Sequence
@@ -74,15 +75,12 @@ def _advance(x: torch.Tensor, u: torch.Tensor, noise: torch.Tensor, diverged: to
             bad_action)
 
 
-_COMPILED_ADVANCE = []      # the torch.compile wrapper of _advance, made on first use (one for all environments)
-
-
+@functools.cache
 def _compiled_advance():
-    """:func:`_advance` compiled (dynamic batch size, fused multiply-adds), one wrapper for all environments."""
-    if not _COMPILED_ADVANCE:
-        _COMPILED_ADVANCE.append(torch.compile(_advance, dynamic=True, fullgraph=True,
-                                               options={"cpp.enable_floating_point_contract_flag": "fast"}))
-    return _COMPILED_ADVANCE[0]
+    """:func:`_advance` compiled (dynamic batch size, fused multiply-adds), made on first use, one wrapper
+    for all environments."""
+    return torch.compile(_advance, dynamic=True, fullgraph=True,
+                         options={"cpp.enable_floating_point_contract_flag": "fast"})
 
 
 class LQEnv(EnvBase):
