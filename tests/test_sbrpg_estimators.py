@@ -108,6 +108,18 @@ class TestAddBack:
         else:
             assert float(ratio) < 1.0
 
+    def test_solve_is_the_cholesky_solution_and_zero_where_it_fails(self):
+        """A positive definite fit gets G⁻¹b (LU's answer); an indefinite one (a failed factorisation) gets
+        β = 0, i.e. no control variate, in its batch element only, and nothing non-finite."""
+        g = torch.Generator().manual_seed(3)
+        z = torch.randn(30, 6, generator=g, dtype=D)
+        good = z.mT @ z + 1e-3 * torch.eye(6, dtype=D)
+        bad = good - 2 * torch.linalg.eigvalsh(good)[-1] * torch.eye(6, dtype=D)
+        b = torch.randn(2, 6, generator=g, dtype=D)
+        beta = PathwiseControlVariate._solve(torch.stack([good, bad]), b)
+        torch.testing.assert_close(beta[0], torch.linalg.solve(good, b[0]), rtol=1e-10, atol=0)
+        assert torch.equal(beta[1], torch.zeros(6, dtype=D))
+
     def test_bad_options(self):
         with pytest.raises(ValueError, match="forget"):
             PathwiseControlVariate(2, 2, 1, 1, lower=False, forget=(1.0,))

@@ -157,6 +157,16 @@ class PathwiseControlVariate(nn.Module):
                                                   F1f) + C[..., fold, None, :, :]
         return Y0, Y1
 
+    @staticmethod
+    def _solve(G: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """β = G⁻¹b for the ridged normal equations G (symmetric positive definite) by Cholesky, half the cost
+        of an LU solve at the thousands of features of a 32×16 system; β = 0 (no control variate) for a fit
+        whose factorisation fails.  ``cholesky_ex``: no host synchronisation and no error on a failed fit
+        (any β keeps the estimate unbiased)."""
+        factor, info = torch.linalg.cholesky_ex(G)
+        beta = torch.cholesky_solve(b.unsqueeze(-1), factor).squeeze(-1)
+        return torch.where((info == 0)[..., None], beta, 0.0)
+
     @torch.no_grad()
     def forward(self, h: torch.Tensor, delta: torch.Tensor, F0: torch.Tensor, F1: torch.Tensor, *,
                 dim: int, update: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -187,11 +197,9 @@ class PathwiseControlVariate(nn.Module):
             moment = torch.stack([_matvec(odd.mT, h[..., 1::2]), _matvec(even.mT, h[..., 0::2])], -2)
             G = lam.view(-1, 1, 1, 1) * self.gram.unsqueeze(-3) + gram.unsqueeze(-4)    # [*batch, λ, 2, p, p]
             b = lam.view(-1, 1, 1) * self.moment.unsqueeze(-2) + moment.unsqueeze(-3)   # [*batch, λ, 2, p]
-            ridge = self.ridge * G.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(torch.finfo(h.dtype).tiny)
-            eye = torch.eye(z.shape[-1], dtype=z.dtype, device=z.device)
-            # solve_ex: no host synchronisation, no error on a singular fit (any β keeps the estimate unbiased,
-            # a non-finite ratio falls back to the plain one)
-            beta = torch.linalg.solve_ex(G + ridge[..., None, None] * eye, b)[0]
+            diagonal = G.diagonal(dim1=-2, dim2=-1)
+            diagonal.add_(self.ridge * diagonal.mean(-1, keepdim=True).clamp_min(torch.finfo(h.dtype).tiny))
+            beta = self._solve(G, b)
             Y0, Y1 = self._prediction(beta, F0, F1)                                # [*batch, λ, N, n, k]
             residual = h.unsqueeze(-2) - (delta.unsqueeze(-4) * (Y0 + Y1)).sum((-2, -1))    # [*batch, λ, N]
             ratio = (residual * residual).sum(-1) / (h * h).sum(-1, keepdim=True).clamp_min(torch.finfo(h.dtype).tiny)
