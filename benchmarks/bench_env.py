@@ -1,9 +1,10 @@
 """Element-steps per second of LQEnv rollouts on the paper's system (issues 3 and 14's benchmark).
 
-Three ways to produce the same data (x_t, u_t, r_t, log π(u_t|x_t) for t < T, policy u = −Kx + Lε):
+Ways to produce the same data (x_t, u_t, r_t, log π(u_t|x_t) for t < T, policy u = −Kx + Lε):
 
 - ``env.rollout``: ``LQEnv.rollout(T, GaussianLinearPolicy, break_when_any_done=False)`` under no_grad
-  (its step compiled at batch ≥ ``COMPILE_MIN_BATCH``, eager below);
+  (its step compiled at batch ≥ ``COMPILE_MIN_BATCH``, eager below), and the same with
+  ``LQEnv(action_noise=False)``, the policy drawing ε from its own generator (2 fewer entries);
 - ``step_tensors``: a loop over the environment's pure-tensor step and its draw_* methods;
 - the reference, a bare torch loop written out below with no torch_lq code: in float64 ``plain_loop``
   (issue 3's), in float32 ``minimal_loop`` (issue 14's: one draw per step, the ``u @ D`` layout, only
@@ -15,23 +16,35 @@ brackets), µs per step, and the ratios (env.rollout / step_tensors isolates Tor
 Targets: float64 env.rollout ≥ 0.8 × plain at batch 65536 and at most 150 µs/step of overhead at
 batch 1; float32 env.rollout ≥ 0.95 × the minimal loop at batch 65536.
 
+Memory, not Python, is what separates env.rollout from the minimal loop at batch 65536: in float32 a
+rollout returns about 78 bytes per step and trajectory (16 entries, 130 MB; 54 bytes without
+``action_noise``) against the minimal loop's 24 (4 entries), and it holds each step's outputs until it
+stacks them.  On this machine first-touching fresh memory costs about 0.3 ms per MB with 4 KB pages
+(128 MB: 50 ms fresh against 16 ms reused).  PyTorch's ``THP_MEM_ALLOC_ENABLE=1`` backs allocations of
+≥ 2 MB with transparent huge pages (where the kernel's ``transparent_hugepage`` is ``madvise`` or
+``always``) and cuts that cost 2–3×; the script sets it before torch allocates, unless the environment
+already sets it, and prints it.
+
 Usage: ``python benchmarks/bench_env.py [--threads 1] [--steps 25] [--repeats 15] [--dtypes float64 float32]``
 """
 from __future__ import annotations
 
-import argparse
-import math
 import os
-import statistics
-import time
 
-import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")     # read once, at torch's first allocation
 
-from torch_lq.envs import LQEnv
-from torch_lq.envs.lq import COMPILE_MIN_BATCH
-from torch_lq.modules import GaussianLinearPolicy
-from torch_lq.system import LQSystem
+import argparse  # noqa: E402
+import math  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import torch  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+
+from torch_lq.envs import LQEnv  # noqa: E402
+from torch_lq.envs.lq import COMPILE_MIN_BATCH  # noqa: E402
+from torch_lq.modules import GaussianLinearPolicy  # noqa: E402
+from torch_lq.system import LQSystem  # noqa: E402
 
 BATCHES = (1, 1024, 65536)
 
@@ -136,7 +149,7 @@ def main() -> None:
     T = args.steps
     print(f"paper system (m=1, n=3, p=1, q=3), T={T} steps, best (median) of {args.repeats} "
           f"({5 * args.repeats} for batch ≤ 1024), torch.set_num_threads({args.threads}), torch {torch.__version__}, "
-          f"load average {os.getloadavg()[0]:.2f} at the start\n")
+          f"THP_MEM_ALLOC_ENABLE={os.environ['THP_MEM_ALLOC_ENABLE']}, load average {os.getloadavg()[0]:.2f} at the start\n")
     for name in args.dtypes:
         dtype = getattr(torch, name)
         system = LQSystem.paper().to(dtype=dtype)
@@ -146,15 +159,18 @@ def main() -> None:
         policy = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype)
         reference, label = (plain_loop, "plain loop") if dtype == torch.float64 else (minimal_loop, "minimal loop")
         print(f"\n{name}: reference = the {label}; env.rollout steps compiled at batch ≥ {COMPILE_MIN_BATCH}\n")
-        print(f"| batch | {label} (steps·b/s) | step_tensors loop | env.rollout | step backend | "
-              f"env.rollout / {label} (median) | env.rollout / step_tensors | {label} µs/step "
-              f"| env.rollout µs/step | overhead µs/step | first rollout (s) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        print(f"| batch | {label} (steps·b/s) | step_tensors loop | env.rollout | env.rollout, no action_noise | "
+              f"step backend | env.rollout / {label} (median) | no action_noise / {label} (median) "
+              f"| env.rollout / step_tensors | {label} µs/step | env.rollout µs/step | overhead µs/step "
+              f"| first rollout (s) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for batch in args.batches:
             env = LQEnv(system, batch_size=(batch,), seed=0)
+            quiet_env = LQEnv(system, batch_size=(batch,), seed=0, action_noise=False)
+            own_noise = GaussianLinearPolicy(K=K, Sigma=Sigma, dtype=dtype, generator=torch.Generator().manual_seed(1))
             generator = torch.Generator().manual_seed(0)
 
-            def rollout():
+            def rollout(env=env, policy=policy):
                 with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
                     env.rollout(T, policy, break_when_any_done=False)
 
@@ -166,12 +182,14 @@ def main() -> None:
             rollout()
             first = time.perf_counter() - start
             times = timings({"ref": lambda: reference(system, K, L, batch, T, generator), "tensors": tensors,
-                             "env": rollout}, args.repeats * (5 if batch <= 1024 else 1))
+                             "env": rollout, "quiet": lambda: rollout(quiet_env, own_noise)},
+                            args.repeats * (5 if batch <= 1024 else 1))
             best = {key: min(v) for key, v in times.items()}
             med = {key: statistics.median(v) for key, v in times.items()}
             rate = lambda t: batch * T / t                                       # noqa: E731
             print(f"| {batch} | {rate(best['ref']):.3g} | {rate(best['tensors']):.3g} | {rate(best['env']):.3g} "
-                  f"| {env.step_backend} | {best['ref'] / best['env']:.2f} ({med['ref'] / med['env']:.2f}) "
+                  f"| {rate(best['quiet']):.3g} | {env.step_backend} | {best['ref'] / best['env']:.2f} "
+                  f"({med['ref'] / med['env']:.2f}) | {best['ref'] / best['quiet']:.2f} ({med['ref'] / med['quiet']:.2f}) "
                   f"| {best['tensors'] / best['env']:.2f} | {1e6 * best['ref'] / T:.0f} | {1e6 * best['env'] / T:.0f} "
                   f"| {1e6 * (best['env'] - best['ref']) / T:.0f} | {first:.1f} |")
     print(f"\nload average {os.getloadavg()[0]:.2f} at the end")

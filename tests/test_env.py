@@ -58,6 +58,24 @@ class TestSpecs:
         assert td["action_noise"].shape == (*batch_size, 2)
         assert env.action_spec.shape == (*batch_size, 2) and env.reward_spec.shape == (*batch_size, 1)
 
+    @pytest.mark.parametrize("batch_size", [(), (4,)])
+    def test_without_action_noise(self, random_system, batch_size):
+        """action_noise=False: no key in the specs or the outputs; the policy draws its own noise from its
+        generator, and the environment's draws are x0 and the dynamics noise only."""
+        env = LQEnv(random_system, batch_size=batch_size, action_noise=False)
+        check_env_specs(env)
+        assert "action_noise" not in env.observation_spec.keys() and "action_noise" not in env.reset().keys()
+        env.set_seed(0)
+        ro = _rollout(env, GaussianLinearPolicy(2, 3, generator=torch.Generator().manual_seed(0)), 4)
+        assert "action_noise" not in ro.keys() and "action_noise" not in ro["next"].keys()
+        env.set_seed(0)
+        x0, w0 = env.draw_initial_state(), env.draw_noise()
+        assert torch.equal(ro["observation"][..., 0, :], x0)
+        x1, _ = env.step_tensors(x0, ro["action"][..., 0, :], w0)          # no ε drawn between x0 and w_0
+        assert torch.equal(ro["next", "observation"][..., 0, :], x1)
+        with pytest.raises(ValueError, match="action_noise"):
+            LQEnv(random_system, action_noise="no")
+
     def test_rollout_keys_and_done(self, paper_system):
         env = LQEnv(paper_system, batch_size=(5,))
         ro = _rollout(env, GaussianLinearPolicy(3, 1), 7)
@@ -159,6 +177,16 @@ class TestMonteCarlo:
         S_exact = exact.truncated_state_covariance(noisy_system, K, Sigma, L)
         S_se = S_samples.std(0) / math.sqrt(N)
         assert ((S_samples.mean(0) - S_exact).abs() <= 5 * S_se).all()
+
+    def test_policy_drawn_noise(self, noisy_system):
+        """action_noise=False (the policy draws ε from its own generator): the same cost law."""
+        K, Sigma = _random_policy_params(noisy_system)
+        N, L = 16000, 5
+        env = LQEnv(noisy_system, batch_size=(N,), seed=14, action_noise=False)
+        policy = GaussianLinearPolicy(K=K, Sigma=Sigma, generator=torch.Generator().manual_seed(15))
+        costs = discounted_cost(_rollout(env, policy, L), noisy_system.gamma, noisy_system.tau)
+        assert _within(float(costs.mean()), float(costs.std()) / math.sqrt(N),
+                       float(exact.truncated_cost(noisy_system, K, Sigma, L)))
 
     def test_rademacher_paper_system(self, paper_system):
         K, Sigma = _paper_policy_params()

@@ -102,6 +102,12 @@ class LQEnv(EnvBase):
             and every ``action_noise`` draw (they are drawn for B/k and repeated).  With a 2M
             batch and k = 2, trajectories i and i + M are an antithetic pair on common random
             numbers: identical when their policies are identical.
+        action_noise: whether the environment draws the policy noise ε and returns it as ``action_noise``
+            (default True: the environment's seed then fixes every draw of a rollout, and common random numbers
+            extend to the policy's noise).  False: no ``action_noise`` key, and a policy draws its own noise
+            (:class:`~torch_lq.modules.GaussianLinearPolicy` from its ``generator`` when the key is absent);
+            a rollout then carries 6 fewer floats per step and trajectory (n = 3), which at batch 65536 makes
+            ``env.rollout`` about 15 % faster (``benchmarks/bench_env.py``).
         compile_step: True (``_step``'s arithmetic and divergence guard run as one loop compiled with
             ``torch.compile``; a compiler failure raises), False (eager), or None (default: compiled for
             batches of at least :data:`COMPILE_MIN_BATCH` trajectories, where it pays for its seconds of
@@ -123,7 +129,7 @@ class LQEnv(EnvBase):
       raw environment.
     - ``action_noise`` [*bs, n]: a standard-normal ε drawn by the environment at each reset and
       step; :class:`~torch_lq.modules.GaussianLinearPolicy` samples u = −Kx + Lε with it, so the
-      environment's seed alone fixes every draw of a rollout.
+      environment's seed alone fixes every draw of a rollout (absent with ``action_noise=False``).
     - ``diverged`` [*bs, 1] (bool): the trajectory's state has left the representable range
       (see below).
     - ``action`` [*bs, n]: the input u (same dtype as the environment).
@@ -172,18 +178,21 @@ class LQEnv(EnvBase):
 
     def __init__(self, system: LQSystem, *, batch_size: Sequence[int] | torch.Size = (), seed: int | None = 0,
                  device=None, dtype: torch.dtype | None = None, noise: str = "gaussian",
-                 common_random_numbers: int = 1, compile_step: bool | None = None) -> None:
+                 common_random_numbers: int = 1, action_noise: bool = True,
+                 compile_step: bool | None = None) -> None:
         if not isinstance(system, LQSystem):
             raise TypeError(f"system must be an LQSystem, got {type(system).__name__}")
         if dtype is not None:
             V.check_float_dtype(dtype)
         V.check_choice("noise", noise, NOISE_LAWS)
         V.check_choice("compile_step", compile_step, (None, True, False))
+        V.check_choice("action_noise", action_noise, (True, False))
         device = torch.device(device) if device is not None else system.device
         super().__init__(batch_size=batch_size, device=device)
         self._check_crn(common_random_numbers, self.batch_size, "batch_size")
         self.system = system.to(device=self.device, dtype=dtype or system.dtype)
         self.noise, self.common_random_numbers = noise, common_random_numbers
+        self.emits_action_noise = action_noise
         self._threshold = torch.finfo(self.system.dtype).max ** 0.25
         self._state_dtype = _STATE_STORAGE[self.system.dtype]
         self._register_matrices(self.system)
@@ -227,10 +236,10 @@ class LQEnv(EnvBase):
         bs, dtype, device = self.batch_size, self.system.dtype, self.device
         state = Composite(state=Unbounded((*bs, self.state_dim), dtype=self._state_dtype, device=device),
                           diverged=Categorical(2, (*bs, 1), dtype=torch.bool, device=device), shape=bs, device=device)
-        self.observation_spec = Composite(
-            observation=Unbounded((*bs, self.state_dim), dtype=dtype, device=device),
-            action_noise=Unbounded((*bs, self.action_dim), dtype=dtype, device=device),
-            **state, shape=bs, device=device)
+        noise = dict(action_noise=Unbounded((*bs, self.action_dim), dtype=dtype, device=device)) \
+            if self.emits_action_noise else {}
+        self.observation_spec = Composite(observation=Unbounded((*bs, self.state_dim), dtype=dtype, device=device),
+                                          **noise, **state, shape=bs, device=device)
         self.state_spec = state.clone()
         self.action_spec = Unbounded((*bs, self.action_dim), dtype=dtype, device=self.device)
         self.reward_spec = Unbounded((*bs, 1), dtype=dtype, device=self.device)
@@ -403,17 +412,20 @@ class LQEnv(EnvBase):
 
     def _output(self, x: torch.Tensor, **entries: torch.Tensor) -> TensorDict:
         """The step/reset output: ``state`` (x's bits), ``observation`` (a copy of x for the agent, unless
-        ``entries`` has one), a fresh ``action_noise``, ``entries``, and done = terminated = False (two tensors)."""
+        ``entries`` has one), a fresh ``action_noise`` (if the environment emits it), ``entries``, and done =
+        terminated = False (two tensors)."""
         flag = self._shapes["diverged"]
         done = torch.zeros(flag, dtype=torch.bool, device=self.device)
         terminated = torch.zeros(flag, dtype=torch.bool, device=self.device)
         observation = entries.pop("observation", None)
+        out = dict(entries, state=x.view(self._state_dtype),
+                   observation=x.clone() if observation is None else observation)
+        if self.emits_action_noise:
+            out["action_noise"] = self.draw_action_noise()
+        out.update(done=done, terminated=terminated)
         # every entry is built here with the batch's shape and device: no per-entry validation (about a third
         # of a step's cost at batch 1)
-        return TensorDict._new_unsafe(dict(entries, state=x.view(self._state_dtype),
-                                           observation=x.clone() if observation is None else observation,
-                                           action_noise=self.draw_action_noise(), done=done, terminated=terminated),
-                                      batch_size=self.batch_size, device=self.device)
+        return TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self.device)
 
     @staticmethod
     def _check_finite_where(rows: torch.Tensor, *, x: torch.Tensor, u: torch.Tensor) -> None:
