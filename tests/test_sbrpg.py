@@ -240,7 +240,7 @@ class TestTrainer:
         assert float(exact.spectral_radius(random_system, K)) < 1           # (reporting only: the step is safe)
 
     def test_preconditioner_is_the_damped_inverse_curvature(self, random_system):
-        """(M̄₊ + λI)⁻¹ against its definition: λ = (β/(2−β))^½ ‖V̄^½‖_F, at least MIN_DAMPING·‖M̄‖; a
+        """(M̄₊ + λI)⁻¹ against its definition: λ = (β/(2−β))^½ ‖V̄^½‖_F (n = 2), at least MIN_DAMPING·‖M̄‖; a
         negative eigenvalue of M̄ is clipped at 0; V̄ is the EMA of (M̂ − M̄)², M̄ the EMA of M̂."""
         from torch_lq.trainers.sbrpg import MIN_DAMPING
         trainer = SBRPGTrainer(random_system, budget=100_000, seed=0)
@@ -259,6 +259,24 @@ class TestTrainer:
                   MIN_DAMPING * float(torch.linalg.eigvalsh(trainer.curvature)[-1]))
         w, V = torch.linalg.eigh(trainer.curvature)
         torch.testing.assert_close(trainer._damped_inverse_curvature(), V @ torch.diag(1 / (w.clamp_min(0) + lam)) @ V.mT)
+
+    def test_damping_estimates_the_spectral_norm_of_the_error(self):
+        """(8.10b) against Monte Carlo: for Wigner-like errors (entry variance 1, diagonal 2) the estimate is
+        at most 1.35× E‖E‖ at every n, where the Frobenius norm overshoots by 1.66× (n = 8) and 2.2× (n = 16);
+        for n ≤ 4 it is the Frobenius norm bit for bit."""
+        from torch_lq.trainers.sbrpg import squared_error_norm
+        g = torch.Generator().manual_seed(0)
+        for n in (2, 3, 4, 8, 16):
+            A = torch.randn(4000, n, n, generator=g, dtype=D)
+            spectral = float(torch.linalg.matrix_norm((A + A.mT) / 2 ** 0.5, ord=2).mean())
+            V = torch.ones(n, n, dtype=D) + torch.eye(n, dtype=D)
+            estimate, frobenius = float(squared_error_norm(V).sqrt()), float(V.sum().sqrt())
+            assert 1.0 <= estimate / spectral <= 1.35
+            if n <= 4:
+                assert torch.equal(squared_error_norm(V), V.sum())
+            else:
+                assert frobenius / spectral >= 1.6
+        assert squared_error_norm(torch.ones(3, 5, 5, dtype=D)).shape == (3,)          # batched over learners
 
     def test_preconditioned_step_applies_the_preconditioner_to_K(self, random_system):
         """The preconditioned rule writes (M̄₊ + λI)⁻¹ ĝ_K Ŝ⁻¹ into K.grad with η₁ = c₁s, and gives the

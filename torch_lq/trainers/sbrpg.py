@@ -119,16 +119,25 @@ PAPER_SETTINGS = dict(estimator="one_point", pullback="paper", step_rule="fixed"
 
 
 def damped_inverse_curvature(curvature: torch.Tensor, curvature_var: torch.Tensor, beta: float) -> torch.Tensor:
-    """(M̄₊ + λI)⁻¹ [..., n, n] (docs/theory.md §8.7): M̄'s eigenvalues clipped at 0 plus λ, its standard
-    error λ = (β/(2−β))^½ ‖V̄^½‖_F (the spread of an exponential average, weight β, of batches of
-    entrywise spread V̄), at least ``MIN_DAMPING`` ‖M̄₊‖; zero where λ is not positive.  The stiffest
-    direction gets the ``normalized`` rule's step c₁s/‖M̄‖, a direction of curvature w ≫ λ the Newton
-    fraction c₁s/w.  Leading dims are learners (the population trainer) or none."""
+    """(M̄₊ + λI)⁻¹ [..., n, n] (docs/theory.md §8.7, (8.10a)): M̄'s eigenvalues clipped at 0 plus λ, the spectral
+    norm of M̄'s error as (8.10b) estimates it from the spread of an exponential average (weight β) of
+    batches of entrywise spread V̄, at least ``MIN_DAMPING`` ‖M̄₊‖; zero where λ is not positive.  The
+    stiffest direction gets the ``normalized`` rule's step c₁s/‖M̄‖, a direction of curvature w ≫ λ the
+    Newton fraction c₁s/w.  Leading dims are learners (the population trainer) or none."""
     w, Q = torch.linalg.eigh(curvature)
     w = w.clamp_min(0)
-    damping = torch.maximum((beta / (2 - beta) * curvature_var.sum((-2, -1))).sqrt(), MIN_DAMPING * w[..., -1])
+    damping = torch.maximum((beta / (2 - beta) * squared_error_norm(curvature_var)).sqrt(), MIN_DAMPING * w[..., -1])
     inverse = (Q / (w + damping[..., None]).unsqueeze(-2)) @ Q.mT
     return torch.where((damping > 0)[..., None, None], inverse, 0.0)
+
+
+def squared_error_norm(variance: torch.Tensor) -> torch.Tensor:
+    """The squared spectral-norm scale of a symmetric random matrix with entrywise variances V [..., n, n]
+    (8.10b): min(Σ_ij V_ij, 4 max_i Σ_j V_ij).  The Frobenius norm bounds the spectral norm; with n ≥ 5
+    rows of comparable spread the row bound (E‖E‖ ≈ 2σ√n for a Wigner matrix, whose ‖E‖_F ≈ σn) is the
+    smaller, by about 2/√n.  For n ≤ 4 it is never the smaller (4 max_i ≥ n · mean_i), so there the damping
+    is the Frobenius norm's, bit for bit."""
+    return torch.minimum(variance.sum((-2, -1)), 4 * variance.sum(-1).amax(-1))
 
 
 def default_horizon(gamma: float, tolerance: float = HORIZON_TOLERANCE) -> int:
