@@ -120,6 +120,22 @@ class TestAddBack:
         torch.testing.assert_close(beta[0], torch.linalg.solve(good, b[0]), rtol=1e-10, atol=0)
         assert torch.equal(beta[1], torch.zeros(6, dtype=D))
 
+    def test_noise_control_variates_are_batched_over_fits(self):
+        """cross_fitted on [S, M] equals S separate calls; features that predict y give ratio < 1, features
+        that are zero give y back with ratio 1."""
+        from torch_lq.objectives.sbrpg import cross_fitted
+        g = torch.Generator().manual_seed(4)
+        z = torch.randn(3, 40, 2, generator=g, dtype=D)
+        z[2] = 0
+        y = z @ torch.tensor([1.0, -2.0], dtype=D) + 0.1 * torch.randn(3, 40, generator=g, dtype=D)
+        y[2] = torch.randn(40, generator=g, dtype=D)
+        res, ratio = cross_fitted(y, z)
+        for i in range(3):
+            res_i, ratio_i = cross_fitted(y[i], z[i])
+            torch.testing.assert_close(res[i], res_i, rtol=1e-12, atol=0)
+            torch.testing.assert_close(ratio[i], ratio_i, rtol=1e-12, atol=0)
+        assert (ratio[:2] < 0.1).all() and float(ratio[2]) == 1.0 and torch.equal(res[2], y[2])
+
     def test_bad_options(self):
         with pytest.raises(ValueError, match="forget"):
             PathwiseControlVariate(2, 2, 1, 1, lower=False, forget=(1.0,))

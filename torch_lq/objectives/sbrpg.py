@@ -12,7 +12,7 @@ from torch_lq import _validation as V
 from torch_lq.errors import DivergedRolloutError, StaleBatchError
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
 from torch_lq.modules.policy import GaussianLinearPolicy
-from torch_lq.objectives.pathwise_cv import (K_ROLLOUT_MOMENTS, L_ROLLOUT_MOMENTS, pair_control_variates,
+from torch_lq.objectives.pathwise_cv import (K_ROLLOUT_MOMENTS, L_ROLLOUT_MOMENTS, _matvec, pair_control_variates,
                                              pathwise_estimates, trajectory_moments)
 
 __all__ = ["PULLBACKS", "CONTROL_VARIATES", "SBRPGLoss"]
@@ -304,29 +304,35 @@ class SBRPGLoss(LossModule):
         z_L = torch.cat([(V @ E[2]).flatten(1), (V @ (W[2] + W[3])).flatten(1)], dim=1)
         out = []
         for diff, delta, z, dim in ((f[0] - f[1], U, z_K, U[0].numel()), (f[2] - f[3], V, z_L, d_L)):
-            diff, ratio = _cross_fitted(diff, z)
+            diff, ratio = cross_fitted(diff, z)
             sq_norm = (delta * delta).sum((-2, -1))
             out.append((dim / 2 * ((diff / sq_norm).view(-1, 1, 1) * delta).mean(0), ratio))
         return out
 
 
-def _cross_fitted(y: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """y − zβ̂ with β̂ fitted by least squares on the other half (even/odd pairs), and the ratio Σres²/Σy².
+def cross_fitted(y: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """y − zβ̂ [..., M] with β̂ fitted by least squares on the other half (even/odd pairs), and the ratio
+    Σres²/Σy² [...], for y [..., M] and features z [..., M, p]; leading dims are independent fits (the
+    population trainer's learners) or none.
 
-    Returns y itself (ratio 1) when a half has fewer than twice as many samples as features, or when
-    the cross-fitted residuals are not smaller than y.
+    Returns y itself (ratio 1) where a half has fewer than twice as many samples as features, where the
+    cross-fitted residuals are not smaller than y, or where a fit is singular (``solve_ex``: no error and
+    no host synchronisation; its non-finite ratio fails the comparison).
     """
-    one = torch.ones((), dtype=y.dtype, device=y.device)
-    if len(y) < 4 * (z.shape[1] + 1):
+    one = torch.ones(y.shape[:-1], dtype=y.dtype, device=y.device)
+    if y.shape[-1] < 4 * (z.shape[-1] + 1):
         return y, one
     res = torch.empty_like(y)
-    folds = (torch.arange(0, len(y), 2, device=y.device), torch.arange(1, len(y), 2, device=y.device))
+    folds = (slice(0, None, 2), slice(1, None, 2))
+    eye = torch.eye(z.shape[-1], dtype=y.dtype, device=y.device)
     for fit, apply in (folds, folds[::-1]):
+        zf = z[..., fit, :]
         # normal equations, not torch.linalg.lstsq: MKL's least squares is not bitwise reproducible
         # (its result depends on the alignment of the buffers), which would break same-seed runs
-        gram = z[fit].mT @ z[fit]
-        ridge = 1e-12 * gram.diagonal().mean().clamp_min(torch.finfo(y.dtype).tiny)
-        beta = torch.linalg.solve(gram + ridge * torch.eye(len(gram), dtype=y.dtype, device=y.device), z[fit].mT @ y[fit])
-        res[apply] = y[apply] - z[apply] @ beta
-    ratio = (res * res).sum() / (y * y).sum().clamp_min(torch.finfo(y.dtype).tiny)
-    return (res, ratio) if ratio < 1 else (y, one)
+        gram = zf.mT @ zf
+        ridge = 1e-12 * gram.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(torch.finfo(y.dtype).tiny)
+        beta = torch.linalg.solve_ex(gram + ridge[..., None, None] * eye, _matvec(zf.mT, y[..., fit]))[0]
+        res[..., apply] = y[..., apply] - _matvec(z[..., apply, :], beta)
+    ratio = (res * res).sum(-1) / (y * y).sum(-1).clamp_min(torch.finfo(y.dtype).tiny)
+    used = ratio < 1
+    return torch.where(used[..., None], res, y), torch.where(used, ratio, one)

@@ -55,6 +55,7 @@ from torch_lq.collectors.compiled import RolloutKernel
 from torch_lq.collectors.perturbed import crn_blocks, orthogonal_perturbations, sphere_perturbations
 from torch_lq.modules.cholesky import paper_sigma_gradient, sigma_gradient
 from torch_lq.objectives.pathwise_cv import pair_control_variates, pathwise_estimates, trajectory_moments
+from torch_lq.objectives.sbrpg import cross_fitted
 from torch_lq.system import LQSystem
 from torch_lq.trainers.common import TrainResult, initial_policy, judge_admissible, progress_row
 from torch_lq.trainers import sbrpg as sbrpg_trainer
@@ -109,24 +110,6 @@ class _Estimates:
     direction_K: torch.Tensor
     grad_Sigma: torch.Tensor
     curvature: torch.Tensor
-
-
-def _cross_fitted(y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-    """SBRPGLoss's cross-fitted control variates (``objectives/sbrpg._cross_fitted``) for each learner:
-    y [S, M] − z β̂ with β̂ fitted on the other half (even/odd pairs); y where that is not smaller."""
-    if y.shape[-1] < 4 * (z.shape[-1] + 1):
-        return y
-    res = torch.empty_like(y)
-    folds = (slice(0, None, 2), slice(1, None, 2))
-    eye = torch.eye(z.shape[-1], dtype=y.dtype, device=y.device)
-    for fit, apply in (folds, folds[::-1]):
-        zf, yf = z[:, fit], y[:, fit]
-        gram = zf.mT @ zf
-        ridge = 1e-12 * gram.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(torch.finfo(y.dtype).tiny)
-        beta = torch.linalg.solve_ex(gram + ridge[:, None, None] * eye, (zf.mT @ yf.unsqueeze(-1)))[0]
-        res[:, apply] = y[:, apply] - (z[:, apply] @ beta).squeeze(-1)
-    ratio = (res * res).sum(-1) / (y * y).sum(-1).clamp_min(torch.finfo(y.dtype).tiny)
-    return torch.where((ratio < 1).unsqueeze(-1), res, y)
 
 
 def _mean_direction(values: torch.Tensor, delta: torch.Tensor, dim: int) -> torch.Tensor:
@@ -347,7 +330,7 @@ class PopulationSBRPGTrainer:
                 W, E = (torch.where(finite.view(-1, 1, 1, 1, 1), v, 0.0) for v in (W, E))
                 z_K = (U @ (W[:, 0] + W[:, 1]).mT).flatten(-2)
                 z_L = torch.cat([(V @ E[:, 2]).flatten(-2), (V @ (W[:, 2] + W[:, 3])).flatten(-2)], dim=-1)
-                diff_K, diff_L = _cross_fitted(diff_K, z_K), _cross_fitted(diff_L, z_L)
+                diff_K, diff_L = cross_fitted(diff_K, z_K)[0], cross_fitted(diff_L, z_L)[0]
             grad_K, grad_L = _mean_direction(diff_K, U, d_K) / 2, _mean_direction(diff_L, V, d_L) / 2
         else:
             grad_K, grad_L = _mean_direction(f[:, 0], U, d_K), _mean_direction(f[:, 1], V, d_L)
