@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 
 from torch_lq import exact
 from torch_lq import linalg
+from torch_lq.exact.operator import scaled_factors
 from torch_lq.errors import ConvergenceError, UnstableGainError
 from torch_lq.system import LQSystem
 
@@ -473,6 +474,21 @@ class TestLargeStateDimension:
         assert (sol_large.method, sol_dense.method) == ("doubling", "policy_iteration")
         assert_rel(sol_large.P, sol_dense.P, 1e-10)
         assert sol_large.cost == pytest.approx(sol_dense.cost, rel=1e-10)
+
+    def test_slow_fixed_point_falls_back_to_the_dense_solve(self, system20, monkeypatch):
+        """A Stein solve whose doubling fixed point has not converged in max_iter iterations (as near ρ = 1)
+        is the dense solve (checked by the same residual test) for m ≤ DENSE_FALLBACK_MAX_DIM, and a
+        ConvergenceError above it."""
+        K, Sigma = _policy(system20, 10, (2,), scale=0.01)
+        F = scaled_factors(system20, K)
+        Y = torch.eye(20, dtype=torch.float64).expand(2, 20, 20)
+        X = linalg.solve_stein(F, Y, tol=1e-12, max_iter=1)
+        monkeypatch.setattr(linalg, "KRONECKER_MAX_DIM", 20)
+        assert_rel(X, linalg.solve_stein(F, Y, tol=1e-12, max_iter=1), 1e-12)
+        monkeypatch.setattr(linalg, "KRONECKER_MAX_DIM", 16)
+        monkeypatch.setattr(linalg, "DENSE_FALLBACK_MAX_DIM", 19)
+        with pytest.raises(ConvergenceError, match="did not converge in 1 iterations .*no dense fallback"):
+            linalg.solve_stein(F, Y, tol=1e-12, max_iter=1)
 
     def test_unstable_gain_on_the_large_path(self, system20):
         K, Sigma = _policy(system20, 11, (2,), scale=0.01)

@@ -25,6 +25,11 @@ __all__ = ["KRONECKER_MAX_DIM", "ROUNDING_FACTOR", "effective_tol", "rounding_to
 
 #: Largest state dimension solved with the dense (Kronecker) operator; above it, doubling.
 KRONECKER_MAX_DIM = 16
+#: Largest state dimension whose Stein solve falls back to the dense operator (2080 symmetric coordinates at 64)
+#: when the doubling fixed point has not converged in ``max_iter`` iterations (a gain near the stability
+#: boundary); at most this many float64 entries of dense operators at once.
+DENSE_FALLBACK_MAX_DIM = 64
+DENSE_FALLBACK_MAX_ENTRIES = 2 ** 27
 #: Rounding allowance of the residual checks, per term of inner dimension (see :func:`rounding_tol`).
 ROUNDING_FACTOR = 8
 
@@ -245,7 +250,9 @@ def solve_stein(F: torch.Tensor, Y: torch.Tensor, *, tol: float, max_iter: int) 
 
     m ≤ ``KRONECKER_MAX_DIM``: one dense solve.  Larger m: Smith doubling for the k = 0 factor
     inside a fixed point on the others (a regular splitting, which converges whenever the whole
-    operator has spectral radius below one), started from the k = 0 solution.
+    operator has spectral radius below one, at its rate: slowly near ρ = 1), started from the k = 0
+    solution; where it has not converged in ``max_iter`` iterations, the dense solve after all when
+    m ≤ ``DENSE_FALLBACK_MAX_DIM`` and the dense operators fit in ``DENSE_FALLBACK_MAX_ENTRIES``.
 
     Verification (docs/theory.md §5): every stack must satisfy
 
@@ -298,7 +305,11 @@ def _solve_stein(F: torch.Tensor, Y: torch.Tensor, *, tol: float, max_iter: int)
         X = X_new
         if done:
             return (X + X.mT) / 2
-    raise ConvergenceError(f"generalised Lyapunov fixed point did not converge in {max_iter} iterations")
+    coordinates = m * (m + 1) // 2
+    if m <= DENSE_FALLBACK_MAX_DIM and F[..., 0, 0, 0].numel() * coordinates ** 2 <= DENSE_FALLBACK_MAX_ENTRIES:
+        return _kron_solve(F, Y)
+    raise ConvergenceError(f"generalised Lyapunov fixed point did not converge in {max_iter} iterations (m = {m}: "
+                           f"no dense fallback above m = {DENSE_FALLBACK_MAX_DIM})")
 
 
 def smith(F0: torch.Tensor, Y: torch.Tensor, *, tol: float, max_doublings: int = 64) -> torch.Tensor:
