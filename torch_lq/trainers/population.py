@@ -461,11 +461,10 @@ class PopulationSBRPGTrainer:
     def _update_curvature(self, go, M_hat) -> None:
         """SBRPGTrainer._update_curvature for the learners of ``go``: M̄ ← M̄ + β(M̂ − M̄),
         V̄ ← (1−β)V̄ + β(M̂ − M̄)⊙(M̂ − M̄) (M̄ = M̂ and V̄ = 0 at a learner's first)."""
-        beta, first = self.settings["curvature_ema"], ~self.has_curvature[:, None, None]
         M_hat = torch.where(go[:, None, None], M_hat, 0.0)                 # a diverged learner's M̂ is not finite
-        deviation = M_hat - self.curvature
-        curvature = torch.where(first, M_hat, self.curvature + beta * deviation)
-        variance = torch.where(first, 0.0, self.curvature_var.lerp(deviation * deviation, beta))
+        curvature, variance = sbrpg_trainer.averaged_curvature(self.curvature, self.curvature_var, M_hat,
+                                                               self.settings["curvature_ema"],
+                                                               ~self.has_curvature[:, None, None])
         self.curvature = torch.where(go[:, None, None], curvature, self.curvature)
         self.curvature_var = torch.where(go[:, None, None], variance, self.curvature_var)
         self.has_curvature |= go

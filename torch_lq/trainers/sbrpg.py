@@ -131,6 +131,16 @@ def damped_inverse_curvature(curvature: torch.Tensor, curvature_var: torch.Tenso
     return torch.where((damping > 0)[..., None, None], inverse, 0.0)
 
 
+def averaged_curvature(curvature: torch.Tensor, variance: torch.Tensor, M_hat: torch.Tensor, beta: float,
+                       first: bool | torch.Tensor = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """(M̄', V̄') of docs/theory.md §8.7: M̄ + β(M̂ − M̄) and (1−β)V̄ + β(M̂ − M̄)⊙(M̂ − M̄), the running
+    curvature estimate and the entrywise spread of the batches' M̂ about it; M̂ and 0 where ``first`` (a
+    learner's first estimate; [..., 1, 1] for the population's learners)."""
+    deviation, first = M_hat - curvature, torch.as_tensor(first, device=M_hat.device)
+    return (torch.where(first, M_hat, curvature + beta * deviation),
+            torch.where(first, 0.0, variance.lerp(deviation * deviation, beta)))
+
+
 def squared_error_norm(variance: torch.Tensor) -> torch.Tensor:
     """The squared spectral-norm scale of a symmetric random matrix with entrywise variances V [..., n, n]
     (8.10b): min(Σ_ij V_ij, 4 max_i Σ_j V_ij).  The Frobenius norm bounds the spectral norm; with n ≥ 5
@@ -385,12 +395,11 @@ class SBRPGTrainer:
     def _update_curvature(self, M_hat: torch.Tensor) -> None:
         """M̄ ← (1−β)M̄ + βM̂ and V̄ ← (1−β)V̄ + β(M̂ − M̄)⊙(M̂ − M̄), the entrywise spread of M̂ about M̄."""
         M_hat = (M_hat + M_hat.mT) / 2
-        if self.curvature is None:
-            self.curvature, self.curvature_var = M_hat.clone(), torch.zeros_like(M_hat)
-            return
-        deviation = M_hat - self.curvature
-        self.curvature = self.curvature + self.curvature_ema * deviation
-        self.curvature_var = self.curvature_var.lerp(deviation * deviation, self.curvature_ema)
+        first = self.curvature is None
+        if first:
+            self.curvature, self.curvature_var = torch.zeros_like(M_hat), torch.zeros_like(M_hat)
+        self.curvature, self.curvature_var = averaged_curvature(self.curvature, self.curvature_var, M_hat,
+                                                                self.curvature_ema, first)
 
     def _damped_inverse_curvature(self) -> torch.Tensor:
         """:func:`damped_inverse_curvature` of this trainer's M̄, V̄."""
