@@ -260,6 +260,24 @@ class TestTrainer:
         w, V = torch.linalg.eigh(trainer.curvature)
         torch.testing.assert_close(trainer._damped_inverse_curvature(), V @ torch.diag(1 / (w.clamp_min(0) + lam)) @ V.mT)
 
+    def test_cost_test_rejects_significant_increases(self):
+        """(8.12): a decrease passes; an increase within κ but positive by more than 2 standard errors of
+        the paired differences fails; a noisy zero-mean difference passes; P = 1 gives no evidence either
+        way (only κ decides); a non-finite or too large increase fails; batched over learners."""
+        from torch_lq.trainers.sbrpg import step_is_acceptable
+        g = torch.Generator().manual_seed(0)
+        old = 100 + torch.randn(25, generator=g, dtype=D)
+        noise = torch.randn(25, generator=g, dtype=D)
+        noise = (noise - noise.mean()) / noise.std()                    # mean 0, standard error 1/5
+        cases = {"decrease": (old - 5 + noise, True), "significant increase": (old + 1 + noise, False),
+                 "noise": (old + 0.3 * noise, True), "beyond kappa": (old + 30, False),
+                 "not finite": (old + torch.tensor(float("inf"), dtype=D), False)}
+        for name, (new, expected) in cases.items():
+            assert bool(step_is_acceptable(old, new, 0.25)) is expected, name
+        assert bool(step_is_acceptable(old[:1], old[:1] + 1, 0.25))
+        batched = step_is_acceptable(torch.stack([old, old]), torch.stack([old - 5 + noise, old + 1 + noise]), 0.25)
+        assert batched.tolist() == [True, False]
+
     def test_damping_estimates_the_spectral_norm_of_the_error(self):
         """(8.10b) against Monte Carlo: for Wigner-like errors (entry variance 1, diagonal 2) the estimate is
         at most 1.35× E‖E‖ at every n, where the Frobenius norm overshoots by 1.66× (n = 8) and 2.2× (n = 16);

@@ -510,8 +510,8 @@ class PopulationSBRPGTrainer:
 
     @torch.no_grad()
     def _cost_test(self, test, K_old, L_old, K_new, L_new) -> torch.Tensor:
-        """Mean cost increase of (K', L') over (K, L) on P common-random-number rollouts ≤ κ·mean|f̂| [S]
-        (False outside ``test``).  Only the learners under test are rolled out: in a large population a
+        """:func:`~torch_lq.trainers.sbrpg.step_is_acceptable` of (K', L') against (K, L) on P
+        common-random-number rollouts [S] (False outside ``test``).  Only the learners under test are rolled out: in a large population a
         few learners retry while the others have moved on."""
         mask = test.tolist()
         idx = test.nonzero().flatten()
@@ -519,8 +519,7 @@ class PopulationSBRPGTrainer:
         K = torch.stack([K_old[idx], K_new[idx]], 1)[:, :, None]
         L = torch.stack([L_old[idx], L_new[idx]], 1)[:, :, None]
         f = self._rollout(x0, eps, noise, K, L, systems=None if self.systems is None else idx)[0]
-        increase = (f[:, 1] - f[:, 0]).mean(-1)
-        passed = torch.isfinite(increase) & (increase <= self.settings["max_increase"] * f[:, 0].abs().mean(-1))
+        passed = sbrpg_trainer.step_is_acceptable(f[:, 0], f[:, 1], self.settings["max_increase"])
         return torch.zeros_like(test).index_put_((idx,), passed)
 
     def _finish(self, mask) -> None:

@@ -41,8 +41,9 @@ the exact cost; never to choose a step):
 - **Safeguards.**  Σ stays positive definite by a multiplicative trust region: η₂ is capped so that
   the eigenvalues of Σ^{-½} Σ' Σ^{-½} = I − η₂ LᵀĜL lie in [½, 2].  Each candidate step is tested
   on common random numbers against the current policy (``probe_rollouts`` P rollouts of each, on
-  the same x₀ and noise): if the mean cost increase exceeds ``max_increase``·mean|f̂| or is not
-  finite, the step is rejected, the step scale halved and the test repeated (at most
+  the same x₀ and noise): if the mean cost increase exceeds ``max_increase``·mean|f̂|, is positive by
+  more than ``SIGNIFICANCE`` standard errors of the paired differences, or is not finite, the step is
+  rejected, the step scale halved and the test repeated (at most
   ``max_retries`` times); after an accepted step the scale doubles back towards 1.  A step that
   moves K by at most r₁ and L by at most r₂ skips the test: the batch has just evaluated the cost
   at that distance in M random directions (near convergence almost every step is that small).  A
@@ -99,6 +100,9 @@ __all__ = ["SBRPGTrainer", "train_sbrpg", "check_sbrpg", "DEFAULT_BUDGET", "defa
 #: step sizes normalised by its norm, or fixed.
 STEP_RULES = ("preconditioned", "normalized", "fixed")
 
+#: A candidate step whose mean cost increase on the probe pairs exceeds this many standard errors is rejected.
+SIGNIFICANCE = 2.0
+
 #: The smallest damping of the preconditioner, as a fraction of ‖M̄‖: no direction's step exceeds
 #: 1/MIN_DAMPING times the ``normalized`` rule's.
 MIN_DAMPING = 0.01
@@ -139,6 +143,22 @@ def averaged_curvature(curvature: torch.Tensor, variance: torch.Tensor, M_hat: t
     deviation, first = M_hat - curvature, torch.as_tensor(first, device=M_hat.device)
     return (torch.where(first, M_hat, curvature + beta * deviation),
             torch.where(first, 0.0, variance.lerp(deviation * deviation, beta)))
+
+
+def step_is_acceptable(cost_old: torch.Tensor, cost_new: torch.Tensor, max_increase: float) -> torch.Tensor:
+    """The cost test (8.12) [...] on P common-random-number pairs of costs [..., P]: the mean increase is
+    finite, at most κ·mean|f̂(K, L)| and not significantly positive (at most ``SIGNIFICANCE`` standard errors
+    of the paired differences; no evidence with P = 1).  Without the last clause a noisy step could raise
+    the cost by up to κ at every iteration: on 32×16 (no control variates, M = 400) the relative error went
+    from 4.9 to 48 (the last iterate: 340) in 10⁷ steps; at M = 100 the run diverged."""
+    diff = cost_new - cost_old
+    increase = diff.mean(-1)
+    P = diff.shape[-1]
+    if P > 1:
+        significant = increase > SIGNIFICANCE * diff.std(-1) / math.sqrt(P)
+    else:
+        significant = torch.zeros_like(increase, dtype=torch.bool)
+    return torch.isfinite(increase) & (increase <= max_increase * cost_old.abs().mean(-1)) & ~significant
 
 
 def squared_error_norm(variance: torch.Tensor) -> torch.Tensor:
@@ -444,15 +464,14 @@ class SBRPGTrainer:
 
     @torch.no_grad()
     def _cost_test(self, K_old, L_old, K_new, L_new) -> bool:
-        """Mean cost increase of (K', L') over (K, L) on P common-random-number rollouts ≤ κ·mean|f̂|."""
+        """:func:`step_is_acceptable` for (K', L') against (K, L) on P common-random-number rollouts."""
         P = self.probe_env.batch_size[0] // 2
         K = torch.stack([K_old, K_new]).repeat_interleave(P, 0)
         L = torch.stack([L_old, L_new]).repeat_interleave(P, 0)
         cost = rollout_statistics(self.probe_env, K, L, horizon=self.horizon, gamma=self.system.gamma,
                                   tau=self.system.tau)["discounted_cost"].sum(-1).view(2, P)
         self.probe_steps += self.probe_frames
-        increase = float((cost[1] - cost[0]).mean())
-        return math.isfinite(increase) and increase <= self.max_increase * float(cost[0].abs().mean())
+        return bool(step_is_acceptable(cost[0], cost[1], self.max_increase))
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> OrderedDict:
