@@ -14,6 +14,8 @@ ends in (``--check`` verifies this for one seed at 4·10⁶).  Configurations:
 - ``previous``: both (the defaults of issue 15's first round);
 - ``noise CV``: the defaults before issue 15 (independent directions, the noise control variates);
 - ``pathwise, iid``: pathwise control variates on independent directions (what the orthogonal blocks buy);
+- ``orthogonal, no CV``: the defaults without control variates (what the pathwise fits buy; at 32×16 they
+  take about 85 % of an iteration's time);
 - ``two_point, no CV``: antithetic pairs, independent directions, no control variates;
 - ``one_point``: the defaults with the paper's one-point estimator (r = 0.1, no control variates);
 - ``paper``: the paper's Algorithm 1 as printed (``PAPER_SETTINGS``).
@@ -51,6 +53,7 @@ CONFIGS = {
     "previous": lambda system: dict(step_rule="normalized", horizon=default_horizon(system.gamma, 2.0 ** -12)),
     "noise CV": dict(control_variates="noise", orthogonal=False),
     "pathwise, iid": dict(orthogonal=False),
+    "orthogonal, no CV": dict(control_variates="none"),
     "two_point, no CV": dict(control_variates="none", orthogonal=False),
     "one_point": dict(estimator="one_point"),
     "paper": PAPER_SETTINGS,
