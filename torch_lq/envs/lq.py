@@ -107,7 +107,7 @@ class LQEnv(EnvBase):
             extend to the policy's noise).  False: no ``action_noise`` key, and a policy draws its own noise
             (:class:`~torch_lq.modules.GaussianLinearPolicy` from its ``generator`` when the key is absent);
             a rollout then carries 6 fewer floats per step and trajectory (n = 3), which at batch 65536 makes
-            ``env.rollout`` about 15 % faster (``benchmarks/bench_env.py``).
+            ``env.rollout`` 10–15 % faster (``benchmarks/bench_env.py``).
         compile_step: True (``_step``'s arithmetic and divergence guard run as one loop compiled with
             ``torch.compile``; a compiler failure raises), False (eager), or None (default: compiled for
             batches of at least :data:`COMPILE_MIN_BATCH` trajectories, where it pays for its seconds of
