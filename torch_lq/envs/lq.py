@@ -404,8 +404,7 @@ class LQEnv(EnvBase):
             return None
         for key, flag, value in (("state", bad_state, x), ("action", bad_action, u)):
             if flag:
-                raise ValueError(f"{key!r} has NaN or infinite entries; LQEnv needs a finite {key} of shape "
-                                 f"{tuple(value.shape)}")
+                raise self._not_finite(key, value)
         shape = self._shapes
         return self._output(x_next.view(shape["state"]), diverged=bad.view(shape["diverged"]),
                             reward=reward.view(shape["diverged"]), observation=observation.view(shape["state"]))
@@ -433,8 +432,13 @@ class LQEnv(EnvBase):
         rows = rows.squeeze(-1)
         for key, value in (("state", x), ("action", u)):
             if not torch.isfinite(value[rows]).all():
-                raise ValueError(f"{key!r} has NaN or infinite entries; LQEnv needs a finite {key} of shape "
-                                 f"{tuple(value.shape)}")
+                raise LQEnv._not_finite(key, value)
+
+    @staticmethod
+    def _not_finite(key: str, value: torch.Tensor) -> ValueError:
+        """The error for a NaN or infinite input ``key`` (eager and compiled steps alike)."""
+        return ValueError(f"{key!r} has NaN or infinite entries; LQEnv needs a finite {key} of shape "
+                          f"{tuple(value.shape)}")
 
     def _reset(self, tensordict: TensorDictBase | None = None, *, set_state: bool = False,
                **kwargs) -> TensorDictBase:

@@ -511,8 +511,8 @@ class PopulationSBRPGTrainer:
     @torch.no_grad()
     def _cost_test(self, test, K_old, L_old, K_new, L_new) -> torch.Tensor:
         """:func:`~torch_lq.trainers.sbrpg.step_is_acceptable` of (K', L') against (K, L) on P
-        common-random-number rollouts [S] (False outside ``test``).  Only the learners under test are rolled out: in a large population a
-        few learners retry while the others have moved on."""
+        common-random-number rollouts [S] (False outside ``test``).  Only the learners under test are
+        rolled out: in a large population a few learners retry while the others have moved on."""
         mask = test.tolist()
         idx = test.nonzero().flatten()
         x0, eps, noise = self._noise(mask, self.P, 1, 2, only=True)

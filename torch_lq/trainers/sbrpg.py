@@ -136,13 +136,15 @@ def damped_inverse_curvature(curvature: torch.Tensor, curvature_var: torch.Tenso
 
 
 def averaged_curvature(curvature: torch.Tensor, variance: torch.Tensor, M_hat: torch.Tensor, beta: float,
-                       first: bool | torch.Tensor = False) -> tuple[torch.Tensor, torch.Tensor]:
+                       first: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(M̄', V̄') of docs/theory.md §8.7: M̄ + β(M̂ − M̄) and (1−β)V̄ + β(M̂ − M̄)⊙(M̂ − M̄), the running
-    curvature estimate and the entrywise spread of the batches' M̂ about it; M̂ and 0 where ``first`` (a
-    learner's first estimate; [..., 1, 1] for the population's learners)."""
-    deviation, first = M_hat - curvature, torch.as_tensor(first, device=M_hat.device)
-    return (torch.where(first, M_hat, curvature + beta * deviation),
-            torch.where(first, 0.0, variance.lerp(deviation * deviation, beta)))
+    curvature estimate and the entrywise spread of the batches' M̂ about it; M̂ and 0 where ``first`` (the
+    population's learners at their first estimate, [S, 1, 1])."""
+    deviation = M_hat - curvature
+    curvature, variance = curvature + beta * deviation, variance.lerp(deviation * deviation, beta)
+    if first is None:
+        return curvature, variance
+    return torch.where(first, M_hat, curvature), torch.where(first, 0.0, variance)
 
 
 def step_is_acceptable(cost_old: torch.Tensor, cost_new: torch.Tensor, max_increase: float) -> torch.Tensor:
@@ -415,11 +417,11 @@ class SBRPGTrainer:
     def _update_curvature(self, M_hat: torch.Tensor) -> None:
         """M̄ ← (1−β)M̄ + βM̂ and V̄ ← (1−β)V̄ + β(M̂ − M̄)⊙(M̂ − M̄), the entrywise spread of M̂ about M̄."""
         M_hat = (M_hat + M_hat.mT) / 2
-        first = self.curvature is None
-        if first:
-            self.curvature, self.curvature_var = torch.zeros_like(M_hat), torch.zeros_like(M_hat)
-        self.curvature, self.curvature_var = averaged_curvature(self.curvature, self.curvature_var, M_hat,
-                                                                self.curvature_ema, first)
+        if self.curvature is None:
+            self.curvature, self.curvature_var = M_hat.clone(), torch.zeros_like(M_hat)
+        else:
+            self.curvature, self.curvature_var = averaged_curvature(self.curvature, self.curvature_var, M_hat,
+                                                                    self.curvature_ema)
 
     def _damped_inverse_curvature(self) -> torch.Tensor:
         """:func:`damped_inverse_curvature` of this trainer's M̄, V̄."""
